@@ -1,0 +1,61 @@
+#!/usr/bin/env python
+"""Export a MATrack model into the runtime's two ONNX graphs.
+
+    python export/export_onnx.py --config NAME (--checkpoint PATH | --random-init --seed N) --out DIR
+                                 [--name FILE_STEM] [--opset 17] [--save-checkpoint] [--lost-threshold T]
+
+Writes DIR/<stem>.onnx (graph 1: backbone + head) and DIR/<stem>.ntc.onnx (graph 2: NTC); <stem>
+defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the checkpoint exported from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import onnx
+
+
+def main(argv: list[str] | None = None) -> int:
+    from matrack_rt.config import CONFIGS
+    from matrack_rt.model import build_model, load_checkpoint, save_checkpoint
+    from matrack_rt.model.export import DEFAULT_OPSET, export_graphs, set_metadata
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", choices=sorted(CONFIGS), help="named configuration (checked against the checkpoint)")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=Path, help="checkpoint with a config dict and a state_dict")
+    src.add_argument("--random-init", action="store_true", help="export a randomly initialized model")
+    ap.add_argument("--seed", type=int, default=0, help="seed for --random-init")
+    ap.add_argument("--out", type=Path, required=True, help="output folder")
+    ap.add_argument("--name", help="file stem (default matrack_<config>)")
+    ap.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset, 17..20")
+    ap.add_argument("--save-checkpoint", action="store_true", help="also write the checkpoint exported from")
+    ap.add_argument("--lost-threshold", type=float, help="recommended lost-target score threshold to store")
+    args = ap.parse_args(argv)
+
+    if args.checkpoint:
+        model = load_checkpoint(args.checkpoint)
+        if args.config and model.config.name != args.config:
+            ap.error(f"--config {args.config} but the checkpoint holds configuration {model.config.name!r}")
+    else:
+        if not args.config:
+            ap.error("--random-init needs --config")
+        model = build_model(args.config, seed=args.seed).eval()
+    stem = args.name or f"matrack_{model.config.name}"
+    g1, g2 = export_graphs(model, args.out / f"{stem}.onnx", opset=args.opset)
+    if args.lost_threshold is not None:
+        for path in (g1, g2):
+            proto = onnx.load(str(path))
+            set_metadata(proto, {"matrack_rt.lost_threshold": repr(float(args.lost_threshold))})
+            onnx.save(proto, str(path))
+    if args.save_checkpoint:
+        save_checkpoint(args.out / f"{stem}.pt", model)
+    for path in (g1, g2):
+        print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

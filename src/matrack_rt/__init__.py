@@ -1,0 +1,22 @@
+"""matrack-rt: the MATrack nighttime UAV tracker as ONNX graphs and a torch-free runtime.
+
+``import matrack_rt`` needs numpy, OpenCV and onnxruntime only; the torch reference model lives in
+``matrack_rt.model`` (torch extra).
+"""
+
+__version__ = "0.1.0"
+
+from .errors import (  # noqa: E402
+    BoxTypeError, ConfigError, DatasetError, FrameTypeError, InvalidBoxError, InvalidFrameError,
+    MATrackError, ModelFileError, ModelMismatchError, NotInitializedError,
+)
+
+from .session import ModelMetadata, OnnxModel, default_providers  # noqa: E402
+from .tracker import Tracker, TrackResult, default_model_path  # noqa: E402
+
+__all__ = [
+    "__version__", "Tracker", "TrackResult", "OnnxModel", "ModelMetadata", "default_providers",
+    "default_model_path", "MATrackError", "InvalidFrameError", "FrameTypeError", "InvalidBoxError",
+    "BoxTypeError", "NotInitializedError", "ModelFileError", "ModelMismatchError", "ConfigError",
+    "DatasetError",
+]

@@ -1,0 +1,307 @@
+"""``matrack-rt``: one command, with subcommands demo, track, info, eval, report, synth and train."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import MATrackError
+
+
+def _parse_box(text: str) -> tuple[float, float, float, float]:
+    parts = text.replace(" ", "").split(",")
+    if len(parts) != 4:
+        raise argparse.ArgumentTypeError(f"--box must be x,y,w,h (4 comma-separated numbers), got {text!r}")
+    try:
+        return tuple(float(p) for p in parts)  # type: ignore[return-value]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--box values must be numbers, got {text!r}") from exc
+
+
+class FrameSource:
+    """Frames from a video file, an image folder (sorted by name) or a camera index."""
+
+    def __init__(self, source: str) -> None:
+        self.folder: list[Path] | None = None
+        self.cap = None
+        path = Path(source)
+        if source.isdigit() and not path.exists():
+            self.cap = cv2.VideoCapture(int(source))
+            if not self.cap.isOpened():
+                raise MATrackErrorCLI(f"cannot open camera {source}")
+        elif path.is_dir():
+            self.folder = sorted(p for p in path.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".bmp"))
+            if not self.folder:
+                raise MATrackErrorCLI(f"{path} holds no .jpg/.png/.bmp images")
+        elif path.is_file():
+            self.cap = cv2.VideoCapture(str(path))
+            if not self.cap.isOpened():
+                raise MATrackErrorCLI(f"cannot open video {path}")
+        else:
+            raise MATrackErrorCLI(f"source {source!r} is neither a video file, an image folder nor a camera index")
+
+    def __len__(self) -> int:
+        if self.folder is not None:
+            return len(self.folder)
+        n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT)) if self.cap is not None else 0
+        return max(n, 0)
+
+    @property
+    def fps(self) -> float:
+        if self.cap is not None:
+            v = self.cap.get(cv2.CAP_PROP_FPS)
+            if v and v > 0:
+                return float(v)
+        return 30.0
+
+    def __iter__(self):
+        if self.folder is not None:
+            for p in self.folder:
+                frame = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                if frame is None:
+                    raise MATrackErrorCLI(f"cannot read image {p}")
+                yield frame
+        else:
+            while True:
+                ok, frame = self.cap.read()
+                if not ok:
+                    break
+                yield frame
+            self.cap.release()
+
+
+class MATrackErrorCLI(MATrackError, OSError):
+    """A source or output the command line cannot use."""
+
+
+def draw(frame: np.ndarray, box, ok: bool, text: str) -> np.ndarray:
+    x, y, w, h = box
+    colour = (0, 255, 0) if ok else (0, 0, 255)
+    cv2.rectangle(frame, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 2)
+    cv2.putText(frame, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return frame
+
+
+def track_frames(tracker, frames, box, out_txt: Path | None, video: Path | None, fps: float,
+                 total: int | None = None, progress: bool = True) -> dict:
+    """Track a frame iterator; boxes are written (and flushed) line by line, so Ctrl-C keeps them."""
+    from tqdm import tqdm
+
+    fh = open(out_txt, "w") if out_txt else None
+    writer = None
+    n, seconds, lost, updates = 0, 0.0, 0, 0
+    boxes = []
+    bar = tqdm(total=total or None, unit="frame", disable=not progress)
+    try:
+        for i, frame in enumerate(frames):
+            t0 = time.perf_counter()
+            if i == 0:
+                tracker.init(frame, box)
+                cur, ok, text = tuple(float(v) for v in box), True, "init"
+            else:
+                r = tracker.track(frame)
+                cur, ok = r.box, r.ok
+                lost += not ok
+                updates += r.template_updated
+                text = f"score {r.score:.2f}" + (" lost" if not ok else "")
+                seconds += time.perf_counter() - t0
+                n += 1
+            boxes.append(cur)
+            if fh:
+                fh.write(",".join(f"{v:.2f}" for v in cur) + "\n")
+                fh.flush()
+            if video:
+                if writer is None:
+                    video.parent.mkdir(parents=True, exist_ok=True)
+                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                             (frame.shape[1], frame.shape[0]))
+                writer.write(draw(frame.copy(), cur, ok, text))
+            bar.update()
+            if n:
+                bar.set_postfix(fps=f"{n / seconds:.1f}")
+    except KeyboardInterrupt:
+        print("\ninterrupted: keeping what was written", file=sys.stderr)
+    finally:
+        bar.close()
+        if fh:
+            fh.close()
+        if writer is not None:
+            writer.release()
+    return {"frames": len(boxes), "fps": n / seconds if seconds else float("nan"), "lost_frames": lost,
+            "template_updates": updates, "boxes": np.array(boxes)}
+
+
+def cmd_track(args) -> int:
+    from .tracker import Tracker
+
+    tracker = Tracker(args.model, intra_op_threads=args.threads)
+    src = FrameSource(args.source)
+    out = Path(args.out) if args.out else None
+    summary = track_frames(tracker, iter(src), args.box, out, Path(args.video) if args.video else None,
+                           src.fps, len(src) or None, not args.quiet)
+    print(f"tracked {summary['frames']} frames at {summary['fps']:.1f} FPS (tracker only), "
+          f"{summary['lost_frames']} lost, {summary['template_updates']} template updates"
+          + (f"; boxes in {out}" if out else "") + (f"; video in {args.video}" if args.video else ""))
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .session import read_metadata
+
+    meta = read_metadata(args.model)
+    width = max(len(k) for k in meta)
+    for k, v in meta.items():
+        print(f"{k:<{width}}  {v}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .eval.runner import format_table, report, run_dataset
+    from .eval.trackers import TrackerSpec
+
+    spec = TrackerSpec(args.tracker, args.model, args.name)
+    out = run_dataset(spec, args.dataset, args.root, args.results, args.sequences, args.workers, not args.quiet)
+    table = report(args.results, args.dataset, args.root, args.sequences, [out.name])
+    print(format_table(args.dataset, table))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .eval.runner import format_table, report, save_plots
+
+    table = report(args.results, args.dataset, args.root, args.sequences, args.trackers)
+    print(format_table(args.dataset, table))
+    if args.json:
+        Path(args.json).write_text(json.dumps(
+            {k: {m: (v.tolist() if isinstance(v, np.ndarray) else v) for m, v in s.items()} for k, s in table.items()},
+            indent=2))
+    if args.plots:
+        try:
+            for p in save_plots(args.dataset, table, args.plots):
+                print(f"wrote {p}")
+        except ImportError:
+            print("plots need matplotlib: pip install 'matrack-rt[plots]'", file=sys.stderr)
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from .synth import EVAL_SEED_BASE, SceneConfig, write_dataset
+
+    cfg = SceneConfig(width=args.width, height=args.height, backgrounds=args.backgrounds)
+    names = write_dataset(args.out, args.sequences, args.frames, EVAL_SEED_BASE + args.first_seed, cfg)
+    print(f"wrote {len(names)} sequences of {args.frames} frames to {args.out} (UAVDark135 layout; "
+          f"eval with --dataset synthetic --root {args.out})")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .eval.metrics import ope_scores
+    from .synth import EVAL_SEED_BASE, SceneConfig, make_sequence
+    from .tracker import Tracker
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # Procedural backgrounds: the demo needs only the runtime install.
+    seq = make_sequence(EVAL_SEED_BASE + args.seed, args.frames, SceneConfig(backgrounds="procedural"))
+    tracker = Tracker(args.model)
+    summary = track_frames(tracker, iter(seq.frames), seq.boxes[0], out / "boxes.txt", out / "demo.mp4",
+                           30.0, len(seq.frames), not args.quiet)
+    scores = ope_scores(summary["boxes"], seq.boxes)
+    print(f"demo: {len(seq.frames)} synthetic night frames ({seq.name}) -> {out / 'demo.mp4'}, {out / 'boxes.txt'}")
+    print(f"FPS {summary['fps']:.1f} (tracker only) | AUC {100 * scores['auc']:.1f} | "
+          f"P {100 * scores['precision']:.1f} | P_norm {100 * scores['norm_precision']:.1f}")
+    return 0
+
+
+def cmd_train(args) -> int:
+    try:
+        from .train import TrainConfig, train
+    except ImportError as exc:
+        raise MATrackErrorCLI(f"training needs the torch extra (pip install 'matrack-rt[torch]'): {exc}") from exc
+    path = train(TrainConfig.load(args.config), max_steps=args.max_steps)
+    print(f"checkpoint: {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="matrack-rt", description="MATrack nighttime UAV tracker runtime")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="track a generated night clip with the shipped model; print FPS and AUC")
+    p.add_argument("--out", default="matrack_demo", help="output folder (demo.mp4, boxes.txt)")
+    p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
+    p.add_argument("--frames", type=int, default=150)
+    p.add_argument("--seed", type=int, default=0, help="offset into the evaluation seeds")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("track", help="track one object in a video, an image folder or a camera")
+    p.add_argument("source", help="video file, image folder or camera index")
+    p.add_argument("--box", type=_parse_box, required=True, help="x,y,w,h of the target in the first frame")
+    p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
+    p.add_argument("--out", help="write one x,y,w,h line per frame here")
+    p.add_argument("--video", help="write an annotated video here (.mp4)")
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = all cores)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("info", help="print a model file's metadata")
+    p.add_argument("model")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("eval", help="one-pass evaluation of a tracker on a dataset")
+    p.add_argument("--dataset", required=True, help="uavdark135, nat2021, nat2021l, darktrack2021, otb, vot, lasot, got10k, trackingnet, synthetic")
+    p.add_argument("--root", required=True, help="dataset folder")
+    p.add_argument("--tracker", default="matrack", help="matrack, static, mil, nano, vit")
+    p.add_argument("--model", help="model file(s) of the tracker (matrack: graph-1 .onnx; nano: folder)")
+    p.add_argument("--name", help="name of the result folder (default from the tracker)")
+    p.add_argument("--sequences", nargs="*", help="only these sequences")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes")
+    p.add_argument("--results", default="results", help="results folder")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("report", help="score result files (ours and others') for a dataset")
+    p.add_argument("results", help="results folder holding <dataset>/<tracker>/<seq>.txt")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--root", required=True)
+    p.add_argument("--sequences", nargs="*")
+    p.add_argument("--trackers", nargs="*", help="only these tracker folders")
+    p.add_argument("--json", help="also write the table (with curves) as JSON")
+    p.add_argument("--plots", help="write success/precision PNGs to this folder (needs matplotlib)")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("synth", help="write a synthetic night benchmark (evaluation seeds)")
+    p.add_argument("out")
+    p.add_argument("--sequences", type=int, default=20)
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--first-seed", type=int, default=0, help="offset into the evaluation seeds")
+    p.add_argument("--width", type=int, default=480)
+    p.add_argument("--height", type=int, default=360)
+    p.add_argument("--backgrounds", default="procedural", choices=["procedural", "natural", "mixed"])
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("train", help="train the reference model (torch extra)")
+    p.add_argument("--config", required=True, help="training config (TOML)")
+    p.add_argument("--max-steps", type=int, help="stop after this many steps (resume later)")
+    p.set_defaults(func=cmd_train)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except MATrackError as exc:
+        print(f"matrack-rt {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

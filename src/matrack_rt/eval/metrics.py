@@ -1,0 +1,105 @@
+"""One-pass evaluation (OPE) metrics exactly as pysot-toolkit computes them for the nighttime
+benchmarks (``pysot/utils/statistics.py``, ``pysot/evaluation/ope_benchmark.py``; DESIGN.md sec. 4).
+
+Boxes are (N, 4) arrays of ``(x, y, w, h)``; right = x + w, bottom = y + h.
+- Success: IoU per frame; frames whose ground truth does not have all of x, y, w, h > 0 (NaN
+  included) get IoU -1, a miss at every threshold. Curve at ``np.arange(0, 1.05, 0.05)`` (21 points)
+  with strict ``IoU > thr``; AUC = mean of the curve.
+- Precision: centres x + (w - 1) / 2, y + (h - 1) / 2; curve at 0..50 px (``<=``); reported at 20 px.
+- Normalized precision: centres divided by the ground-truth (w, h) (+1e-16) before the distance;
+  curve at 0..0.50 step 0.01 (``<=``); reported at 0.20.
+- For both precisions, frames whose ground-truth centre does not have both coordinates > 0 get
+  distance -1, a hit at every threshold. The denominator is always all frames.
+Some forks differ (UDAT checks only w, h > 0; pytracking forces pred[0] = gt[0]); we follow pysot.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InvalidBoxError
+
+SUCCESS_THRESHOLDS = np.arange(0, 1.05, 0.05)
+PRECISION_THRESHOLDS = np.arange(0, 51, 1)
+NORM_PRECISION_THRESHOLDS = np.arange(0, 51, 1) / 100.0
+
+
+def _check(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pred = np.asarray(pred, np.float64)
+    gt = np.asarray(gt, np.float64)
+    if pred.ndim != 2 or pred.shape[1] != 4 or gt.ndim != 2 or gt.shape[1] != 4:
+        raise InvalidBoxError(f"pred and gt must be (N, 4) arrays, got {pred.shape} and {gt.shape}")
+    if pred.shape[0] != gt.shape[0]:
+        raise InvalidBoxError(f"pred has {pred.shape[0]} boxes but gt has {gt.shape[0]}; they must match")
+    return pred, gt
+
+
+def overlap_ratio(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """IoU per frame, clipped to [0, 1]; -1 where the ground truth is invalid (pysot's rule)."""
+    pred, gt = _check(pred, gt)
+    left = np.maximum(pred[:, 0], gt[:, 0])
+    right = np.minimum(pred[:, 0] + pred[:, 2], gt[:, 0] + gt[:, 2])
+    top = np.maximum(pred[:, 1], gt[:, 1])
+    bottom = np.minimum(pred[:, 1] + pred[:, 3], gt[:, 1] + gt[:, 3])
+    inter = np.maximum(0, right - left) * np.maximum(0, bottom - top)
+    union = pred[:, 2] * pred[:, 3] + gt[:, 2] * gt[:, 3] - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.clip(np.nan_to_num(inter / union, nan=0.0, posinf=0.0, neginf=0.0), 0, 1)
+    with np.errstate(invalid="ignore"):
+        valid = np.all(gt > 0, axis=1)  # NaN compares False
+    return np.where(valid, iou, -1.0)
+
+
+def success_curve(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    iou = overlap_ratio(pred, gt)
+    return np.array([(iou > t).mean() if iou.size else 0.0 for t in SUCCESS_THRESHOLDS])
+
+
+def _centers(b: np.ndarray) -> np.ndarray:
+    return np.stack([b[:, 0] + (b[:, 2] - 1) / 2, b[:, 1] + (b[:, 3] - 1) / 2], 1)
+
+
+def _distance_curve(dist: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.array([(dist <= t).mean() if dist.size else 0.0 for t in thresholds])
+
+
+def center_distances(pred: np.ndarray, gt: np.ndarray, normalized: bool = False) -> np.ndarray:
+    pred, gt = _check(pred, gt)
+    pc, gc = _centers(pred), _centers(gt)
+    if normalized:
+        size = gt[:, 2:] + 1e-16
+        pc, gc = pc / size, gc / size
+    dist = np.sqrt(((pc - gc) ** 2).sum(1))
+    with np.errstate(invalid="ignore"):
+        valid = np.all(_centers(gt) > 0, axis=1)
+    return np.where(valid, dist, -1.0)
+
+
+def precision_curve(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    return _distance_curve(center_distances(pred, gt), PRECISION_THRESHOLDS)
+
+
+def norm_precision_curve(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    return _distance_curve(center_distances(pred, gt, normalized=True), NORM_PRECISION_THRESHOLDS)
+
+
+def ope_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """Per-sequence OPE numbers as fractions in [0, 1]: ``auc``, ``precision`` (20 px),
+    ``norm_precision`` (0.2), plus the three curves (``success_curve``, ``precision_curve``,
+    ``norm_precision_curve``)."""
+    s, p, n = success_curve(pred, gt), precision_curve(pred, gt), norm_precision_curve(pred, gt)
+    return {
+        "auc": float(s.mean()), "precision": float(p[20]), "norm_precision": float(n[20]),
+        "success_curve": s, "precision_curve": p, "norm_precision_curve": n,
+    }
+
+
+def dataset_scores(per_sequence: list[dict]) -> dict:
+    """Dataset numbers = mean over sequences of the per-sequence values (pysot)."""
+    if not per_sequence:
+        raise InvalidBoxError("no sequences to average")
+    out = {k: float(np.mean([s[k] for s in per_sequence])) for k in ("auc", "precision", "norm_precision")}
+    for k in ("success_curve", "precision_curve", "norm_precision_curve"):
+        out[k] = np.mean([s[k] for s in per_sequence], axis=0)
+    return out

@@ -1,0 +1,165 @@
+"""OPE runner and report: run a tracker over a dataset, write pysot-style result files, score them.
+
+Results: ``<results>/<dataset>/<tracker>/<seq>.txt`` (one ``x,y,w,h`` per frame, comma separated; the
+first line is the given box) and ``<seq>_time.txt`` (seconds per frame). A sequence whose result
+file exists is skipped, so an interrupted run resumes. Files are written whole or not at all.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import DatasetError
+from .datasets import Sequence, load_dataset, read_boxes
+from .metrics import dataset_scores, ope_scores
+from .trackers import TrackerSpec
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def run_sequence(tracker, seq: Sequence) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (N, 4) and per-frame seconds (N,) of one tracker on one sequence (OPE: init on frame 0)."""
+    if not seq.valid_mask()[0]:
+        raise DatasetError(f"sequence {seq.name!r}: the first frame has no valid box to start from")
+    boxes = np.zeros((len(seq), 4))
+    times = np.zeros(len(seq))
+    for i, path in enumerate(seq.frames):
+        frame = cv2.imread(path, cv2.IMREAD_COLOR)
+        if frame is None:
+            raise DatasetError(f"cannot read frame {path}")
+        t0 = time.perf_counter()
+        if i == 0:
+            tracker.init(frame, seq.ground_truth[0])
+            boxes[0] = seq.ground_truth[0]
+        else:
+            out = tracker.track(frame)
+            boxes[i] = out.box if hasattr(out, "box") else out
+        times[i] = time.perf_counter() - t0
+    return boxes, times
+
+
+def _run_one(spec: TrackerSpec, seq: Sequence, out_dir: str, threads: int) -> str:
+    if threads:
+        cv2.setNumThreads(threads)
+    tracker = spec.build()
+    boxes, times = run_sequence(tracker, seq)
+    out = Path(out_dir)
+    _atomic_write(out / f"{seq.name}_time.txt", "\n".join(f"{t:.6f}" for t in times) + "\n")
+    _atomic_write(out / f"{seq.name}.txt", "\n".join(",".join(f"{v:.4f}" for v in b) for b in boxes) + "\n")
+    return seq.name
+
+
+def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str | Path,
+                sequences: list[str] | None = None, workers: int = 1, progress: bool = True) -> Path:
+    """Run ``spec`` on every (remaining) sequence; returns the tracker's result folder."""
+    seqs = load_dataset(dataset, root, sequences)
+    out = Path(results) / dataset / spec.display_name
+    out.mkdir(parents=True, exist_ok=True)
+    todo = [s for s in seqs if not (out / f"{s.name}.txt").is_file()]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(seqs), initial=len(seqs) - len(todo), desc=f"{spec.display_name} on {dataset}", unit="seq")
+    if workers <= 1:
+        for s in todo:
+            _run_one(spec, s, str(out), 0)
+            if bar:
+                bar.update()
+    else:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        spec_w = TrackerSpec(spec.kind, spec.model, spec.name, threads if spec.kind == "matrack" else 0)
+        with ProcessPoolExecutor(workers) as pool:
+            futures = [pool.submit(_run_one, spec_w, s, str(out), threads) for s in todo]
+            for f in as_completed(futures):
+                f.result()
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    return out
+
+
+def score_results(result_dir: str | Path, seqs: list[Sequence]) -> dict:
+    """Dataset scores of one tracker's result folder (missing sequences are an error), with FPS
+    from the time files when present (frames / total seconds, init frame excluded)."""
+    result_dir = Path(result_dir)
+    per_seq, frames, seconds = [], 0, 0.0
+    for s in seqs:
+        path = result_dir / f"{s.name}.txt"
+        if not path.is_file():
+            raise DatasetError(f"no result for sequence {s.name!r} in {result_dir}")
+        pred = read_boxes(path)
+        if len(pred) != len(s):
+            raise DatasetError(f"{path}: {len(pred)} boxes for {len(s)} frames")
+        per_seq.append(ope_scores(pred, s.ground_truth))
+        tpath = result_dir / f"{s.name}_time.txt"
+        if tpath.is_file():
+            t = np.loadtxt(tpath, ndmin=1)
+            frames += len(t) - 1
+            seconds += float(t[1:].sum())
+    scores = dataset_scores(per_seq)
+    scores["fps"] = frames / seconds if seconds > 0 else float("nan")
+    scores["sequences"] = len(seqs)
+    return scores
+
+
+def report(results: str | Path, dataset: str, root: str | Path, sequences: list[str] | None = None,
+           trackers: list[str] | None = None) -> dict[str, dict]:
+    """Scores of every tracker folder under ``<results>/<dataset>/`` (ours and others' raw results)."""
+    seqs = load_dataset(dataset, root, sequences)
+    base = Path(results) / dataset
+    if not base.is_dir():
+        raise DatasetError(f"no results for dataset {dataset!r} under {results} (expected {base})")
+    names = trackers or sorted(p.name for p in base.iterdir() if p.is_dir())
+    return {name: score_results(base / name, seqs) for name in names}
+
+
+def format_table(dataset: str, table: dict[str, dict]) -> str:
+    """The paper's columns (x100), one row per tracker."""
+    lines = [f"{dataset}", f"{'Tracker':<24}{'P':>7}{'P_norm':>8}{'AUC':>7}{'FPS':>9}"]
+    for name, s in sorted(table.items(), key=lambda kv: -kv[1]["auc"]):
+        lines.append(f"{name:<24}{100 * s['precision']:>7.1f}{100 * s['norm_precision']:>8.1f}"
+                     f"{100 * s['auc']:>7.1f}{s['fps']:>9.1f}")
+    return "\n".join(lines)
+
+
+def save_plots(dataset: str, table: dict[str, dict], out_dir: str | Path) -> list[Path]:
+    """Success and precision plots as PNG (needs the ``plots`` extra, matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .metrics import PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for key, xs, label, fmt in (
+        ("success_curve", SUCCESS_THRESHOLDS, "Overlap threshold", "AUC"),
+        ("precision_curve", PRECISION_THRESHOLDS, "Location error threshold (px)", "P@20"),
+    ):
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for name, s in sorted(table.items(), key=lambda kv: -kv[1]["auc"]):
+            val = s["auc"] if fmt == "AUC" else s["precision"]
+            ax.plot(xs, s[key], label=f"{name} [{100 * val:.1f}]")
+        ax.set_xlabel(label)
+        ax.set_ylabel("Success rate" if fmt == "AUC" else "Precision")
+        ax.set_title(f"{dataset}: {'success' if fmt == 'AUC' else 'precision'} plot")
+        ax.legend(fontsize=7)
+        path = out_dir / f"{dataset}_{key.split('_')[0]}.png"
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+        plt.close(fig)
+        paths.append(path)
+    return paths

@@ -1,0 +1,109 @@
+"""Pure geometry of the tracker: crops, Hanning window, peak decoding, mapping boxes back.
+
+Box convention everywhere: ``(x, y, w, h)`` in pixels, (x, y) the top-left corner, 0-based,
+continuous coordinates (the pixel with index i covers [i, i + 1)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CropInfo:
+    """Where a square crop lies in the frame: top-left ``(x0, y0)`` and ``scale`` = out px per frame px."""
+
+    x0: float
+    y0: float
+    scale: float
+    out_size: int
+
+    def to_frame(self, box_crop: np.ndarray) -> np.ndarray:
+        """Crop-pixel box (x, y, w, h) -> frame-pixel box."""
+        b = np.asarray(box_crop, np.float64)
+        return np.array([b[0] / self.scale + self.x0, b[1] / self.scale + self.y0,
+                         b[2] / self.scale, b[3] / self.scale])
+
+    def to_crop(self, box: np.ndarray) -> np.ndarray:
+        """Frame-pixel box -> crop-pixel box."""
+        b = np.asarray(box, np.float64)
+        return np.array([(b[0] - self.x0) * self.scale, (b[1] - self.y0) * self.scale,
+                         b[2] * self.scale, b[3] * self.scale])
+
+
+def crop_info(box, factor: float, out_size: int) -> CropInfo:
+    """OSTrack's ``sample_target`` region: a square of side ceil(sqrt(w*h) * factor) centred on the
+    box. Unlike OSTrack the corner is not rounded: warpAffine samples sub-pixel positions for free."""
+    x, y, w, h = (float(v) for v in box)
+    side = math.ceil(math.sqrt(w * h) * factor)
+    side = max(side, 1)
+    return CropInfo(x + 0.5 * w - 0.5 * side, y + 0.5 * h - 0.5 * side, out_size / side, out_size)
+
+
+def crop(frame: np.ndarray, info: CropInfo, border_value: int = 0) -> np.ndarray:
+    """Crop + pad + resize in one ``cv2.warpAffine`` (pixel-centre convention of ``cv2.resize``).
+
+    Pixels outside the frame are ``border_value`` (OSTrack pads with zeros)."""
+    s = info.scale
+    # dst pixel centre (j + 0.5) = s * (src centre (i + 0.5) - x0)
+    m = np.array([[s, 0.0, s * (0.5 - info.x0) - 0.5], [0.0, s, s * (0.5 - info.y0) - 0.5]], np.float64)
+    return cv2.warpAffine(
+        frame, m, (info.out_size, info.out_size), flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT, borderValue=(border_value,) * 3,
+    )
+
+
+def hanning_window(size: int) -> np.ndarray:
+    """OSTrack's window: outer product of 0.5 (1 - cos(2 pi k / (size + 1))), k = 1..size."""
+    h = np.hanning(size + 2)[1:-1].astype(np.float32)
+    return np.outer(h, h)
+
+
+def decode_peak(score: np.ndarray, size: np.ndarray, offset: np.ndarray,
+                window: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+    """Box at the peak of the (windowed) score map, in crop-normalized units [0, 1].
+
+    Args:
+        score: (F, F) score map in [0, 1]; size: (2, F, F) w, h; offset: (2, F, F) sub-cell x, y.
+        window: optional (F, F) multiplier applied before the peak is taken.
+    Returns: ``(cx, cy, w, h)``, the windowed peak value, and the raw score at the peak.
+    """
+    f = score.shape[-1]
+    windowed = score * window if window is not None else score
+    idx = int(np.argmax(windowed))
+    iy, ix = divmod(idx, f)
+    cx = (ix + float(offset[0, iy, ix])) / f
+    cy = (iy + float(offset[1, iy, ix])) / f
+    box = np.array([cx, cy, float(size[0, iy, ix]), float(size[1, iy, ix])])
+    return box, float(windowed.flat[idx]), float(score[iy, ix])
+
+
+def cxcywh_to_xywh(b) -> np.ndarray:
+    return np.array([b[0] - b[2] / 2, b[1] - b[3] / 2, b[2], b[3]], np.float64)
+
+
+def clip_box(box, width: int, height: int, margin: float) -> np.ndarray:
+    """Keep at least ``margin`` px of the box inside the frame, and w, h >= margin (OSTrack's
+    ``clip_box``; OSTrack uses 10 px, too much for UAV targets of a few pixels)."""
+    x, y, w, h = (float(v) for v in box)
+    m = min(margin, width, height)
+    x1 = min(max(x, 0.0), width - m)
+    y1 = min(max(y, 0.0), height - m)
+    x2 = min(max(x + w, x1 + m), float(width))
+    y2 = min(max(y + h, y1 + m), float(height))
+    return np.array([x1, y1, x2 - x1, y2 - y1])
+
+
+def iou_xywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of (N, 4) boxes row by row (0 where either box is empty)."""
+    a, b = np.atleast_2d(a).astype(np.float64), np.atleast_2d(b).astype(np.float64)
+    lt = np.maximum(a[:, :2], b[:, :2])
+    rb = np.minimum(a[:, :2] + a[:, 2:], b[:, :2] + b[:, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
+    union = np.prod(a[:, 2:], axis=1) + np.prod(b[:, 2:], axis=1) - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / union, 0.0)

@@ -1,0 +1,122 @@
+"""Export the reference model into the two ONNX graphs of ``matrack_rt.graph_io``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import warnings
+from pathlib import Path
+
+import onnx
+import torch
+from torch import nn
+
+from .. import __version__
+from ..graph_io import (
+    FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
+    ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
+)
+from .matrack import MATrack
+
+DEFAULT_OPSET = 17  # portable: opset 23+ emits the Attention op unknown to older runtimes / TensorRT
+
+
+class _Graph1(nn.Module):
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, template_static, template_dynamic, search):
+        out = self.model.predict(template_static, template_dynamic, search)
+        return tuple(out[k] for k in GRAPH1_OUTPUTS)
+
+
+class _Graph2(nn.Module):
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, search_tokens, dynamic_tokens):
+        return self.model.confidence(search_tokens, dynamic_tokens)
+
+
+def model_id(model: MATrack) -> str:
+    """Content hash of config + weights: both graphs of one export carry it."""
+    h = hashlib.sha256(json.dumps(model.config.to_dict(), sort_keys=True).encode())
+    for key, value in sorted(model.state_dict().items()):
+        h.update(key.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def metadata_for(model: MATrack, role: str, mid: str, precision: str = "fp32") -> dict[str, str]:
+    c = model.config
+    return {
+        "matrack_rt.format": FORMAT_VERSION,
+        "matrack_rt.role": role,
+        "matrack_rt.model_id": mid,
+        "matrack_rt.config_name": c.name,
+        "matrack_rt.config": json.dumps(c.to_dict(), sort_keys=True),
+        "matrack_rt.search_size": str(c.search_size),
+        "matrack_rt.template_size": str(c.template_size),
+        "matrack_rt.search_factor": repr(float(c.search_factor)),
+        "matrack_rt.template_factor": repr(float(c.template_factor)),
+        "matrack_rt.output_stride": str(c.output_stride),
+        "matrack_rt.feat_size": str(c.feat_size),
+        "matrack_rt.input_format": INPUT_FORMAT,
+        "matrack_rt.normalization": json.dumps({"in_graph": True, "mean": c.mean, "std": c.std}),
+        "matrack_rt.update_low": repr(float(c.update_low)),
+        "matrack_rt.update_high": repr(float(c.update_high)),
+        "matrack_rt.exporter_version": f"matrack-rt {__version__}, torch {torch.__version__}",
+        "matrack_rt.precision": precision,
+    }
+
+
+def set_metadata(proto: onnx.ModelProto, meta: dict[str, str]) -> None:
+    keep = [p for p in proto.metadata_props if p.key not in meta]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(keep)
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+
+
+def _export(module: nn.Module, args: tuple, path: Path, inputs, outputs, opset: int) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # TorchScript exporter's deprecation chatter
+        torch.onnx.export(
+            module, args, str(path), input_names=list(inputs), output_names=list(outputs),
+            opset_version=opset, do_constant_folding=True, dynamo=False,
+        )
+
+
+def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPSET) -> tuple[Path, Path]:
+    """Write graph 1 to ``out_path`` and graph 2 beside it (``ntc_path_for``); batch 1, fixed shapes.
+
+    Returns both paths. The model is put in eval mode first: with Gumbel noise or batch statistics
+    in the graph the export would be neither deterministic nor correct.
+    """
+    if not 17 <= opset <= 20:
+        raise ValueError(f"opset must be in the portable range 17..20, got {opset}")
+    model = model.eval()
+    g1_path = Path(out_path)
+    g2_path = Path(ntc_path_for(str(g1_path)))
+    g1_path.parent.mkdir(parents=True, exist_ok=True)
+    mid = model_id(model)
+    ins = model.example_inputs(generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        args1 = tuple(ins[k] for k in GRAPH1_INPUTS)
+        out = model.predict(*args1)
+        args2 = tuple(out[k] for k in GRAPH2_INPUTS)
+    for module, args, path, names_in, names_out, role in (
+        # Wrappers in eval too: the exporter restores each wrapper's mode recursively afterwards.
+        (_Graph1(model).eval(), args1, g1_path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, ROLE_BACKBONE),
+        (_Graph2(model).eval(), args2, g2_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_NTC),
+    ):
+        tmp = path.with_name(path.name + ".tmp")
+        _export(module, args, tmp, names_in, names_out, opset)
+        proto = onnx.load(str(tmp))
+        set_metadata(proto, metadata_for(model, role, mid))
+        onnx.checker.check_model(proto, full_check=True)
+        onnx.save(proto, str(tmp))
+        tmp.replace(path)
+    return g1_path, g2_path

@@ -1,0 +1,196 @@
+"""onnxruntime sessions of the two graphs, their metadata, and the checks that they belong together.
+
+One :class:`OnnxModel` holds both sessions and can serve any number of :class:`~matrack_rt.Tracker`
+instances (sessions are read-only; ``InferenceSession.run`` is thread-safe).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from .errors import ModelFileError, ModelMismatchError
+from .graph_io import (
+    FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
+    ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
+)
+
+_SKIP_PROVIDERS = {"AzureExecutionProvider"}  # remote inference, never a local default
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    """What the runtime reads from a graph's ``metadata_props``."""
+
+    role: str
+    model_id: str
+    config_name: str
+    search_size: int
+    template_size: int
+    search_factor: float
+    template_factor: float
+    output_stride: int
+    feat_size: int
+    update_low: float
+    update_high: float
+    precision: str
+    exporter_version: str
+    lost_threshold: float | None
+    props: dict
+
+    @classmethod
+    def from_props(cls, props: dict[str, str], source: str) -> ModelMetadata:
+        def get(key: str) -> str:
+            full = f"matrack_rt.{key}"
+            if full not in props:
+                raise ModelFileError(
+                    f"{source} is not a matrack-rt graph: metadata key {full!r} is missing "
+                    "(export it with export/export_onnx.py)"
+                )
+            return props[full]
+
+        if get("format") != FORMAT_VERSION:
+            raise ModelFileError(f"{source}: graph format {get('format')!r}, this runtime reads {FORMAT_VERSION!r}")
+        if get("input_format") != INPUT_FORMAT:
+            raise ModelFileError(f"{source}: input format {get('input_format')!r}, expected {INPUT_FORMAT!r}")
+        try:
+            lost = props.get("matrack_rt.lost_threshold")
+            meta = cls(
+                role=get("role"), model_id=get("model_id"), config_name=get("config_name"),
+                search_size=int(get("search_size")), template_size=int(get("template_size")),
+                search_factor=float(get("search_factor")), template_factor=float(get("template_factor")),
+                output_stride=int(get("output_stride")), feat_size=int(get("feat_size")),
+                update_low=float(get("update_low")), update_high=float(get("update_high")),
+                precision=get("precision"), exporter_version=get("exporter_version"),
+                lost_threshold=float(lost) if lost is not None else None, props=dict(props),
+            )
+        except ValueError as exc:
+            raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc
+        if meta.feat_size * meta.output_stride != meta.search_size:
+            raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
+        return meta
+
+    @property
+    def config(self) -> dict:
+        return json.loads(self.props.get("matrack_rt.config", "{}"))
+
+
+def default_providers() -> list[str]:
+    """Every provider this onnxruntime build offers, in its priority order (CPU last)."""
+    provs = [p for p in ort.get_available_providers() if p not in _SKIP_PROVIDERS]
+    if "CPUExecutionProvider" in provs:
+        provs.remove("CPUExecutionProvider")
+    return provs + ["CPUExecutionProvider"]
+
+
+def _session(path: Path, providers: list[str], threads: int) -> ort.InferenceSession:
+    if not path.is_file():
+        raise ModelFileError(f"model file not found: {path}")
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    if threads:
+        opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(path), opts, providers=providers)
+    except Exception as exc:  # onnxruntime raises its own (non-OSError) types for bad files
+        raise ModelFileError(f"cannot load {path} as an ONNX model: {exc}") from exc
+
+
+def _check_io(sess: ort.InferenceSession, path: Path, inputs, outputs, shapes: dict) -> None:
+    got_in = [i.name for i in sess.get_inputs()]
+    got_out = [o.name for o in sess.get_outputs()]
+    if got_in != list(inputs):
+        raise ModelMismatchError(f"{path}: inputs {got_in}, expected {list(inputs)}")
+    if not set(outputs) <= set(got_out):
+        raise ModelMismatchError(f"{path}: outputs {got_out}, expected {list(outputs)}")
+    for i in sess.get_inputs():
+        if i.name in shapes and list(i.shape) != list(shapes[i.name][0]):
+            raise ModelMismatchError(
+                f"{path}: input {i.name!r} has shape {i.shape}, but its metadata implies {list(shapes[i.name][0])}"
+            )
+        if i.name in shapes and i.type != shapes[i.name][1]:
+            raise ModelMismatchError(f"{path}: input {i.name!r} is {i.type}, expected {shapes[i.name][1]}")
+
+
+class OnnxModel:
+    """Both graphs of an exported model, loaded once.
+
+    Args:
+        path: graph 1 (backbone + head). Graph 2 is ``ntc_path`` or, by default, the file beside it
+            named ``<name>.ntc.onnx`` for ``<name>.onnx``.
+        providers: onnxruntime execution providers; default :func:`default_providers`.
+        intra_op_threads: threads per session (0 = onnxruntime's default, all cores).
+    """
+
+    def __init__(self, path: str | os.PathLike, ntc_path: str | os.PathLike | None = None, *,
+                 providers: list[str] | None = None, intra_op_threads: int = 0) -> None:
+        if not isinstance(intra_op_threads, int) or intra_op_threads < 0:
+            raise ModelMismatchError(f"intra_op_threads must be an int >= 0, got {intra_op_threads!r}")
+        if not isinstance(path, (str, os.PathLike)):
+            raise ModelFileError(f"model must be a path to an .onnx file, got {type(path).__name__}")
+        self.path = Path(path)
+        self.ntc_path = Path(ntc_path) if ntc_path is not None else Path(ntc_path_for(str(self.path)))
+        self.providers = list(providers) if providers is not None else default_providers()
+        unknown = [p for p in self.providers if p not in ort.get_available_providers()]
+        if unknown:
+            raise ModelMismatchError(f"providers {unknown} not available; this onnxruntime offers {ort.get_available_providers()}")
+        self._g1 = _session(self.path, self.providers, intra_op_threads)
+        if not self.ntc_path.is_file():
+            raise ModelFileError(
+                f"NTC graph not found: {self.ntc_path} (expected beside {self.path.name} as "
+                f"{Path(ntc_path_for(self.path.name)).name}, or pass ntc_path=)"
+            )
+        self._g2 = _session(self.ntc_path, self.providers, intra_op_threads)
+        self.metadata = ModelMetadata.from_props(self._g1.get_modelmeta().custom_metadata_map, str(self.path))
+        meta2 = ModelMetadata.from_props(self._g2.get_modelmeta().custom_metadata_map, str(self.ntc_path))
+        if self.metadata.role != ROLE_BACKBONE or meta2.role != ROLE_NTC:
+            raise ModelMismatchError(
+                f"graph roles are {self.metadata.role!r} ({self.path.name}) and {meta2.role!r} "
+                f"({self.ntc_path.name}); expected {ROLE_BACKBONE!r} and {ROLE_NTC!r}"
+            )
+        if self.metadata.model_id != meta2.model_id:
+            raise ModelMismatchError(
+                f"graphs do not belong together: {self.path.name} has model id {self.metadata.model_id}, "
+                f"{self.ntc_path.name} has {meta2.model_id}"
+            )
+        m = self.metadata
+        t, s = m.template_size, m.search_size
+        u8 = "tensor(uint8)"
+        _check_io(self._g1, self.path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, {
+            "template_static": ([1, t, t, 3], u8), "template_dynamic": ([1, t, t, 3], u8),
+            "search": ([1, s, s, 3], u8),
+        })
+        _check_io(self._g2, self.ntc_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, {})
+        self._out1 = list(GRAPH1_OUTPUTS)
+
+    def run_graph1(self, template_static: np.ndarray, template_dynamic: np.ndarray,
+                   search: np.ndarray) -> dict[str, np.ndarray]:
+        """Crops (1, H, W, 3) uint8 BGR -> graph-1 outputs by name."""
+        out = self._g1.run(self._out1, {
+            "template_static": template_static, "template_dynamic": template_dynamic, "search": search,
+        })
+        return dict(zip(self._out1, out))
+
+    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray) -> float:
+        (conf,) = self._g2.run(["confidence"], {"search_tokens": search_tokens, "dynamic_tokens": dynamic_tokens})
+        return float(conf.reshape(-1)[0])
+
+    @property
+    def active_providers(self) -> list[str]:
+        return self._g1.get_providers()
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, str]:
+    """All metadata_props of one ONNX file (for ``matrack-rt info``), without building the pair."""
+    sess = _session(Path(path), ["CPUExecutionProvider"], 1)
+    meta = dict(sess.get_modelmeta().custom_metadata_map)
+    meta["inputs"] = ", ".join(f"{i.name} {i.type} {i.shape}" for i in sess.get_inputs())
+    meta["outputs"] = ", ".join(f"{o.name} {o.type} {o.shape}" for o in sess.get_outputs())
+    return meta

@@ -1,0 +1,268 @@
+"""The tracker: ``Tracker.init(frame, box)`` then ``Tracker.track(frame)`` per frame.
+
+Frames are OpenCV images: (H, W, 3) uint8 in **BGR** order. Grayscale (H, W) / (H, W, 1) and BGRA
+(H, W, 4) uint8 frames are converted; float and other dtypes are rejected (their value range is
+ambiguous). A frame whose size differs from the one given to ``init`` is rejected: re-``init``
+after a resolution change. Boxes are ``(x, y, w, h)`` in pixels, 0-based top-left, floats.
+
+Thread safety: a ``Tracker`` instance holds per-target state and is **not** thread-safe; use one
+instance per target and thread. Instances may share one loaded model (``OnnxModel``) across
+threads: onnxruntime sessions are safe for concurrent ``run`` calls.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from .errors import (
+    BoxTypeError, ConfigError, FrameTypeError, InvalidBoxError, InvalidFrameError, ModelFileError,
+    NotInitializedError,
+)
+from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window
+from .session import ModelMetadata, OnnxModel
+
+DEFAULT_MODEL_FILE = "matrack_edge.onnx"
+DEFAULT_LOST_THRESHOLD = 0.2
+
+
+def default_model_path() -> Path:
+    """The shipped model: inside the installed wheel (``matrack_rt/_models``), or the source tree's
+    ``models/`` folder for an editable install."""
+    candidates = [
+        Path(str(resources.files("matrack_rt"))) / "_models" / DEFAULT_MODEL_FILE,
+        Path(__file__).resolve().parents[2] / "models" / DEFAULT_MODEL_FILE,
+    ]
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise ModelFileError(
+        f"the default model {DEFAULT_MODEL_FILE} was not found (looked in "
+        f"{', '.join(str(c.parent) for c in candidates)}); pass a model path"
+    )
+
+
+class Backend(Protocol):
+    """What the tracker needs of a model: its metadata and the two graphs."""
+
+    metadata: ModelMetadata
+
+    def run_graph1(self, template_static: np.ndarray, template_dynamic: np.ndarray,
+                   search: np.ndarray) -> dict[str, np.ndarray]: ...
+
+    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray) -> float: ...
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """One frame's answer.
+
+    Attributes:
+        box: (x, y, w, h) floats in frame pixels (the previous box when ``ok`` is False).
+        score: peak of the (windowed) score map in [0, 1].
+        confidence: NTC confidence s_c in (0, 1); NaN on frames where no update was possible
+            (target lost or within ``min_update_interval`` of the last update), as the NTC graph
+            is only run when its answer can change something.
+        template_updated: the dynamic template was replaced from this frame.
+        ok: ``score`` is above the lost-target threshold.
+        frame_index: 0 for the init frame, then 1, 2, ...
+    """
+
+    box: tuple[float, float, float, float]
+    score: float
+    confidence: float
+    template_updated: bool
+    ok: bool
+    frame_index: int
+
+    def __post_init__(self) -> None:
+        if len(self.box) != 4:
+            raise ValueError(f"box must have 4 values, got {len(self.box)}")
+
+
+@dataclass(frozen=True)
+class _State:
+    template_static: np.ndarray  # (1, T, T, 3) uint8
+    template_dynamic: np.ndarray
+    box: np.ndarray  # (4,) float64 x, y, w, h
+    frame_index: int
+    last_update: int
+    frame_shape: tuple[int, int]
+
+
+def as_bgr_frame(frame) -> np.ndarray:
+    """Validate a frame and return it as a contiguous (H, W, 3) uint8 BGR array."""
+    if not isinstance(frame, np.ndarray):
+        raise FrameTypeError(
+            f"frame must be a numpy array (H, W, 3) uint8 BGR, got {type(frame).__name__}"
+        )
+    if frame.dtype != np.uint8:
+        raise FrameTypeError(
+            f"frame must be uint8, got {frame.dtype}; convert first, e.g. "
+            "np.clip(frame * 255, 0, 255).astype(np.uint8) for floats in [0, 1]"
+        )
+    if frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] == 1):
+        if frame.size == 0:
+            raise InvalidFrameError(f"frame is empty: shape {frame.shape}")
+        return cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_GRAY2BGR)
+    if frame.ndim != 3 or frame.shape[2] not in (3, 4):
+        raise InvalidFrameError(
+            f"frame must have shape (H, W, 3) BGR (or (H, W), (H, W, 1) gray, (H, W, 4) BGRA), got {frame.shape}"
+        )
+    if frame.shape[0] == 0 or frame.shape[1] == 0:
+        raise InvalidFrameError(f"frame is empty: shape {frame.shape}")
+    if frame.shape[2] == 4:
+        return cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_BGRA2BGR)
+    return np.ascontiguousarray(frame)
+
+
+def as_box(box, frame_shape: tuple[int, int]) -> np.ndarray:
+    """Validate an (x, y, w, h) box against a frame of shape (H, W)."""
+    if isinstance(box, (str, bytes)) or box is None or not hasattr(box, "__len__"):
+        raise BoxTypeError(f"box must be a sequence of 4 numbers (x, y, w, h), got {type(box).__name__}")
+    if len(box) != 4:
+        raise InvalidBoxError(f"box must have 4 values (x, y, w, h), got {len(box)}")
+    try:
+        b = np.array([float(v) for v in box], np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BoxTypeError(f"box values must be numbers, got {list(box)!r}") from exc
+    if not np.isfinite(b).all():
+        raise InvalidBoxError(f"box values must be finite, got {b.tolist()}")
+    if b[2] <= 0 or b[3] <= 0:
+        raise InvalidBoxError(f"box width and height must be > 0, got w={b[2]}, h={b[3]}")
+    h, w = frame_shape
+    if b[0] >= w or b[1] >= h or b[0] + b[2] <= 0 or b[1] + b[3] <= 0:
+        raise InvalidBoxError(f"box {b.tolist()} lies entirely outside the {w}x{h} frame")
+    return b
+
+
+class Tracker:
+    """MATrack single-object tracker over onnxruntime (or any :class:`Backend`).
+
+    Args:
+        model: path of graph 1, an already loaded :class:`OnnxModel` (to share it between
+            trackers), or another backend; ``None`` = the shipped default model.
+        ntc_model: path of graph 2 when it is not beside graph 1 as ``<name>.ntc.onnx``.
+        providers: onnxruntime execution providers (default: the best available, CPU last).
+        intra_op_threads: onnxruntime threads per session (0 = all cores).
+        hanning: multiply the score map by a Hanning window before taking the peak.
+        update_band: NTC band ``(low, high)``; the dynamic template is replaced when
+            low <= s_c <= high. Default: the model's metadata (0.5, 1.0); the paper's literal
+            band is ``(0.3, 0.8)``.
+        min_update_interval: frames between two template updates (>= 1).
+        lost_threshold: ``ok`` is False when the score is at or below this (default: the model's
+            metadata, else 0.2). While lost, the box stays where it was.
+        clip_margin: px of the box kept inside the frame when clipping (OSTrack: 10).
+    """
+
+    def __init__(self, model: str | os.PathLike | Backend | None = None, *, ntc_model=None,
+                 providers: list[str] | None = None, intra_op_threads: int = 0, hanning: bool = True,
+                 update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
+                 lost_threshold: float | None = None, clip_margin: float = 2.0) -> None:
+        if model is None:
+            model = default_model_path()
+        if isinstance(model, (str, os.PathLike)):
+            model = OnnxModel(model, ntc_model, providers=providers, intra_op_threads=intra_op_threads)
+        elif not (hasattr(model, "run_graph1") and hasattr(model, "metadata")):
+            raise ModelFileError(f"model must be a path, an OnnxModel or a backend, got {type(model).__name__}")
+        self.model: Backend = model
+        meta = model.metadata
+        if not isinstance(hanning, bool):
+            raise ConfigError(f"hanning must be True or False, got {hanning!r}")
+        band = update_band if update_band is not None else (meta.update_low, meta.update_high)
+        if (not isinstance(band, (tuple, list)) or len(band) != 2
+                or not all(isinstance(v, (int, float)) for v in band) or not 0 <= band[0] < band[1] <= 1):
+            raise ConfigError(f"update_band must be (low, high) with 0 <= low < high <= 1, got {band!r}")
+        if not isinstance(min_update_interval, int) or min_update_interval < 1:
+            raise ConfigError(f"min_update_interval must be an int >= 1, got {min_update_interval!r}")
+        if lost_threshold is None:
+            lost_threshold = meta.lost_threshold if meta.lost_threshold is not None else DEFAULT_LOST_THRESHOLD
+        if not isinstance(lost_threshold, (int, float)) or not 0 <= lost_threshold < 1:
+            raise ConfigError(f"lost_threshold must be in [0, 1), got {lost_threshold!r}")
+        if not isinstance(clip_margin, (int, float)) or clip_margin < 0:
+            raise ConfigError(f"clip_margin must be >= 0, got {clip_margin!r}")
+        self.update_band = (float(band[0]), float(band[1]))
+        self.min_update_interval = min_update_interval
+        self.lost_threshold = float(lost_threshold)
+        self.clip_margin = float(clip_margin)
+        self.window = hanning_window(meta.feat_size) if hanning else None
+        self._meta = meta
+        self._state: _State | None = None
+        self._last: TrackResult | None = None
+
+    # --- public API ------------------------------------------------------------------------------
+    def init(self, frame: np.ndarray, box) -> None:
+        """Start tracking the object in ``box`` = (x, y, w, h) of ``frame`` (BGR uint8)."""
+        img = as_bgr_frame(frame)
+        b = as_box(box, img.shape[:2])
+        template = self._template(img, b)
+        self._state = _State(template, template, b, 0, 0, img.shape[:2])
+        self._last = TrackResult(tuple(float(v) for v in b), 1.0, math.nan, False, True, 0)
+
+    def track(self, frame: np.ndarray) -> TrackResult:
+        """Locate the target in the next frame."""
+        st = self._state
+        if st is None:
+            raise NotInitializedError("track() called before init(frame, box)")
+        img = as_bgr_frame(frame)
+        if img.shape[:2] != st.frame_shape:
+            raise InvalidFrameError(
+                f"frame size changed from {st.frame_shape[1]}x{st.frame_shape[0]} to "
+                f"{img.shape[1]}x{img.shape[0]}; call init() again for a new resolution"
+            )
+        m = self._meta
+        info = crop_info(st.box, m.search_factor, m.search_size)
+        search = crop(img, info)[None]
+        out = self.model.run_graph1(st.template_static, st.template_dynamic, search)
+        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
+        index = st.frame_index + 1
+        ok = score > self.lost_threshold
+        new_box = st.box
+        if ok:
+            in_crop = cxcywh_to_xywh(box_n * m.search_size)
+            new_box = clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
+        confidence, updated, dynamic, last_update = math.nan, False, st.template_dynamic, st.last_update
+        if ok and index - st.last_update >= self.min_update_interval:
+            confidence = self.model.run_ntc(out["search_tokens"], out["dynamic_tokens"])
+            low, high = self.update_band
+            if low <= confidence <= high:
+                dynamic, updated, last_update = self._template(img, new_box), True, index
+        self._state = replace(st, template_dynamic=dynamic, box=new_box, frame_index=index, last_update=last_update)
+        self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
+        return self._last
+
+    def update(self, frame: np.ndarray) -> tuple[bool, tuple[float, float, float, float]]:
+        """OpenCV's tracker verb: ``ok, (x, y, w, h) = tracker.update(frame)``."""
+        r = self.track(frame)
+        return r.ok, r.box
+
+    def getTrackingScore(self) -> float:  # noqa: N802 - OpenCV's spelling, for drop-in use
+        """The last frame's score (as ``cv2.TrackerVit.getTrackingScore``)."""
+        if self._last is None:
+            raise NotInitializedError("getTrackingScore() called before init(frame, box)")
+        return self._last.score
+
+    def reset(self) -> None:
+        """Forget the target; ``init`` must be called again."""
+        self._state = None
+        self._last = None
+
+    @property
+    def initialized(self) -> bool:
+        return self._state is not None
+
+    @property
+    def last_result(self) -> TrackResult | None:
+        return self._last
+
+    # --- internals -------------------------------------------------------------------------------
+    def _template(self, img: np.ndarray, box: np.ndarray) -> np.ndarray:
+        m = self._meta
+        return crop(img, crop_info(box, m.template_factor, m.template_size))[None]

@@ -1,0 +1,118 @@
+"""Training samples: crops of a (static, dynamic, search) triplet with the usual tracking jitter.
+
+Crops use the runtime's own ``geometry.crop`` so training and inference see identical pixels.
+Sample ``i`` of a run is a pure function of ``(seed, i)``; ranks of a distributed run take disjoint
+slices of the same global index stream, so one process with batch B*world sees the same samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from ..config import MATrackConfig
+from ..geometry import crop, crop_info
+from .sources import Source, View
+
+
+@dataclass(frozen=True)
+class JitterConfig:
+    """OSTrack's defaults: search scale jitter 0.25 and centre jitter 3; templates unjittered."""
+
+    search_scale: float = 0.25
+    search_center: float = 3.0
+    template_scale: float = 0.0
+    template_center: float = 0.0
+    flip_probability: float = 0.5
+    blur_probability: float = 0.1
+    negative_probability: float = 0.0  # search crop away from the target (NTC stage)
+
+
+def _jittered_box(box: np.ndarray, scale: float, center: float, rng: np.random.Generator) -> np.ndarray:
+    size = box[2:] * np.exp(rng.standard_normal(2) * scale)
+    max_off = np.sqrt(np.prod(size)) * center
+    c = box[:2] + box[2:] / 2 + max_off * (rng.random(2) - 0.5)
+    return np.concatenate([c - size / 2, size])
+
+
+def _safe_box(box: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    if np.isfinite(box).all() and box[2] > 0 and box[3] > 0:
+        return box
+    h, w = frame.shape[:2]
+    return np.array([w / 4, h / 4, w / 8, h / 8])
+
+
+def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: np.random.Generator) -> dict:
+    (fs, bs, _), (fd, bd, _), (fx, bx, visible) = views
+    bs, bd = _safe_box(bs, fs), _safe_box(bd, fd)
+    negative = rng.random() < jit.negative_probability
+    ref = _safe_box(bx, fx)
+    if negative:  # centre the search crop on a random place of the frame instead of the target
+        h, w = fx.shape[:2]
+        side = np.sqrt(ref[2] * ref[3])
+        ref = np.array([rng.uniform(0, w - side), rng.uniform(0, h - side), ref[2], ref[3]])
+    crops = []
+    for frame, box, size, factor, sj, cj in (
+        (fs, bs, cfg.template_size, cfg.template_factor, jit.template_scale, jit.template_center),
+        (fd, bd, cfg.template_size, cfg.template_factor, jit.template_scale, jit.template_center),
+        (fx, ref, cfg.search_size, cfg.search_factor, jit.search_scale, jit.search_center),
+    ):
+        info = crop_info(_jittered_box(box, sj, cj, rng), factor, size)
+        img = crop(frame, info)
+        if rng.random() < jit.blur_probability:
+            img = cv2.GaussianBlur(img, (3, 3), float(rng.uniform(0.3, 1.2)))
+        crops.append((img, info))
+    search_info = crops[2][1]
+    target = search_info.to_crop(bx) / cfg.search_size if np.isfinite(bx).all() else np.full(4, np.nan)
+    cx, cy = target[0] + target[2] / 2, target[1] + target[3] / 2
+    inside = bool(np.isfinite(target).all() and 0 <= cx < 1 and 0 <= cy < 1)
+    visible = bool(visible and inside)
+    imgs = [c[0] for c in crops]
+    if rng.random() < jit.flip_probability:
+        imgs = [np.ascontiguousarray(i[:, ::-1]) for i in imgs]
+        cx = 1.0 - cx
+    box_cxcywh = np.array([cx, cy, target[2], target[3]], np.float32) if visible else np.zeros(4, np.float32)
+    return {
+        "template_static": torch.from_numpy(imgs[0]),
+        "template_dynamic": torch.from_numpy(imgs[1]),
+        "search": torch.from_numpy(imgs[2]),
+        "box": torch.from_numpy(box_cxcywh),
+        "visible": torch.tensor(float(visible)),
+    }
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """Index -> sample, deterministic in ``(seed, index)``; sources drawn by weight."""
+
+    def __init__(self, sources: list[tuple[Source, float]], cfg: MATrackConfig, jitter: JitterConfig,
+                 seed: int, length: int = 10**9) -> None:
+        self.sources = [s for s, _ in sources]
+        w = np.array([w for _, w in sources], np.float64)
+        self.weights = w / w.sum()
+        self.cfg, self.jitter, self.seed, self.length = cfg, jitter, seed, length
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict:
+        rng = np.random.default_rng([self.seed, index])
+        source = self.sources[int(rng.choice(len(self.sources), p=self.weights))]
+        return make_sample(source.sample(rng), self.cfg, self.jitter, rng)
+
+
+class ShardedSampler(torch.utils.data.Sampler):
+    """Global sample stream ``start, start+1, ...`` in batches of ``batch * world``; rank r takes the
+    r-th slice of each global batch."""
+
+    def __init__(self, batch: int, rank: int, world: int, start_step: int = 0) -> None:
+        self.batch, self.rank, self.world, self.start_step = batch, rank, world, start_step
+
+    def __iter__(self):
+        step = self.start_step
+        while True:
+            base = step * self.batch * self.world + self.rank * self.batch
+            yield from range(base, base + self.batch)
+            step += 1

@@ -1,0 +1,310 @@
+"""Training: stage 1 (backbone, MHB, AKTG, head) on 2*CE + 2*SIoU, stage 2 (NTC only, BCE).
+
+One TOML file per run (``TrainConfig``); checkpoints hold the config dict and state_dicts and are
+written atomically, so ``matrack-rt train --config FILE`` resumes where a killed run stopped.
+Runs under ``torchrun`` as DDP (gloo on CPU, nccl on GPU); each rank takes its slice of the global
+sample stream (``ShardedSampler``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from ..config import get_config
+from ..errors import ConfigError
+from ..model import MATrack, load_pretrained_vit, read_checkpoint, save_checkpoint
+from .data import JitterConfig, PairDataset, ShardedSampler
+from .losses import (
+    box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, score_ce, siou_loss,
+)
+from .sources import build_source
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    kind: str
+    weight: float = 1.0
+    root: str | None = None
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class NTCStageConfig:
+    steps: int = 0
+    lr: float = 1e-4
+    batch_size: int = 32
+    negative_probability: float = 0.5
+    iou_threshold: float = 0.5  # label 1 when the predicted box has IoU >= this with the truth
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Loss weights default to the paper's (2, 2, no L1); ``l1_weight`` adds
+    OSTrack's L1 box term, an addition of ours for short from-scratch runs."""
+
+    name: str
+    model: str = "edge"
+    model_overrides: dict = field(default_factory=dict)
+    out_dir: str = "runs/default"
+    steps: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 0
+    lr_drop_fraction: float = 0.8  # paper: x0.1 after epoch 120 of 150
+    lr_drop_factor: float = 0.1
+    grad_clip: float = 0.1
+    bf16: bool = True
+    threads: int = 0  # 0: torch's default
+    num_workers: int = 1
+    seed: int = 0
+    checkpoint_every: int = 100
+    log_every: int = 10
+    ce_weight: float = 2.0
+    siou_weight: float = 2.0
+    l1_weight: float = 0.0
+    init_from: str = ""  # a timm/MAE/OSTrack/OTETrack ViT checkpoint
+    sources: tuple[SourceConfig, ...] = (SourceConfig("synthetic", 3.0), SourceConfig("still", 1.0))
+    jitter: JitterConfig = JitterConfig()
+    ntc: NTCStageConfig = NTCStageConfig()
+
+    def __post_init__(self) -> None:
+        if self.steps < 0 or self.batch_size < 1 or not self.lr > 0:
+            raise ConfigError(f"steps >= 0, batch_size >= 1 and lr > 0 required, got {self.steps}, {self.batch_size}, {self.lr}")
+        if not self.sources:
+            raise ConfigError("at least one [[sources]] entry is required")
+        get_config(self.model)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"unknown training config keys {unknown}; allowed: {sorted(known)}")
+        try:
+            if "sources" in d:
+                d["sources"] = tuple(SourceConfig(**s) for s in d["sources"])
+            if "jitter" in d:
+                d["jitter"] = JitterConfig(**d["jitter"])
+            if "ntc" in d:
+                d["ntc"] = NTCStageConfig(**d["ntc"])
+            return cls(**d)
+        except TypeError as exc:
+            raise ConfigError(f"bad training config: {exc}") from exc
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"training config not found: {path}")
+        with open(path, "rb") as fh:
+            return cls.from_dict(tomllib.load(fh))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --- distributed helpers -------------------------------------------------------------------------
+def _dist_setup() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+class _Predict(nn.Module):
+    """What DDP wraps: graph-1 prediction (with logits) of the model."""
+
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, template_static, template_dynamic, search):
+        return self.model.predict(template_static, template_dynamic, search)
+
+
+class _Confidence(nn.Module):
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, search_tokens, dynamic_tokens):
+        return self.model.confidence(search_tokens, dynamic_tokens)
+
+
+def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float) -> float:
+    lr = cfg_lr * (factor if step >= int(drop_at * total) else 1.0)
+    if warmup and step < warmup:
+        lr *= (step + 1) / warmup
+    return lr
+
+
+def _loader(cfg: TrainConfig, mcfg, jitter: JitterConfig, batch: int, rank: int, world: int,
+            start: int, seed: int):
+    sources = [(build_source(s.kind, s.root, **s.options), s.weight) for s in cfg.sources]
+    ds = PairDataset(sources, mcfg, jitter, seed)
+    sampler = ShardedSampler(batch, rank, world, start)
+    kw = {"num_workers": cfg.num_workers}
+    if cfg.num_workers:
+        kw.update(persistent_workers=True, prefetch_factor=4)
+    return iter(torch.utils.data.DataLoader(ds, batch_size=batch, sampler=sampler, **kw))
+
+
+def stage1_loss(out: dict, batch: dict, cfg: TrainConfig) -> tuple[torch.Tensor, dict]:
+    vis = batch["visible"]
+    box = batch["box"]
+    f = out["score_logits"].shape[-1]
+    n_vis = vis.sum().clamp(min=1)
+    logits = out["score_logits"].float()
+    ce = (score_ce(logits, gaussian_target(box.clamp(0, 1), f)) * vis).sum() / n_vis
+    pred = boxes_at_center(box, out["size_map"].float(), out["offset_map"].float())
+    safe = torch.where(vis[:, None] > 0, box, torch.full_like(box, 0.5))
+    siou = (siou_loss(pred, safe) * vis).sum() / n_vis
+    l1 = ((pred - safe).abs().sum(1) * vis).sum() / n_vis
+    loss = cfg.ce_weight * ce + cfg.siou_weight * siou + cfg.l1_weight * l1
+    with torch.no_grad():
+        iou = (box_iou_cxcywh(decode_argmax(out["score_map"].float(), out["size_map"].float(),
+                                            out["offset_map"].float()), safe) * vis).sum() / n_vis
+    return loss, {"ce": ce.item(), "siou": siou.item(), "l1": l1.item(), "iou": iou.item()}
+
+
+def _log(path: Path, record: dict) -> None:
+    with open(path, "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+
+
+def train(cfg: TrainConfig, max_steps: int | None = None) -> Path:
+    """Run (or resume) both stages; returns the path of the final checkpoint (rank 0 writes it)."""
+    rank, world = _dist_setup()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mcfg = get_config(cfg.model).replace(**cfg.model_overrides) if cfg.model_overrides else get_config(cfg.model)
+    torch.manual_seed(cfg.seed)
+    model = MATrack(mcfg)
+    if cfg.init_from:
+        report = load_pretrained_vit(model, torch.load(cfg.init_from, map_location="cpu", weights_only=True))
+        if rank == 0:
+            print(f"init_from {cfg.init_from}: {len(report.missing)} missing, {len(report.unexpected)} unexpected keys")
+    last = out / "last.pt"
+    stage, step, opt_state = 1, 0, None
+    if last.is_file():
+        ckpt = read_checkpoint(last)
+        model.load_state_dict(ckpt["state_dict"])
+        stage, step, opt_state = ckpt["stage"], ckpt["step"], ckpt.get("optimizer")
+        if rank == 0:
+            print(f"resuming {last}: stage {stage}, step {step}")
+    (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
+    log_path = out / "log.jsonl"
+    budget = max_steps if max_steps is not None else math.inf
+    done = 0
+
+    def save(tag: str, **extra) -> None:
+        if rank == 0:
+            save_checkpoint(out / tag, model, **extra)
+
+    # --- stage 1 ---------------------------------------------------------------------------------
+    if stage == 1:
+        for p in model.ntc.parameters():
+            p.requires_grad_(False)
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        if opt_state:
+            opt.load_state_dict(opt_state)
+        net = _Predict(model)
+        if world > 1:
+            net = nn.parallel.DistributedDataParallel(net)
+        model.train()
+        batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
+        t0 = time.time()
+        while step < cfg.steps and done < budget:
+            lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            batch = next(batches)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and not torch.cuda.is_available()):
+                pred = net(batch["template_static"], batch["template_dynamic"], batch["search"])
+            loss, parts = stage1_loss(pred, batch, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            step += 1
+            done += 1
+            if rank == 0 and (step % cfg.log_every == 0 or step == 1):
+                rec = {"stage": 1, "step": step, "loss": loss.item(), "lr": lr,
+                       "sec_per_step": (time.time() - t0) / done, **parts}
+                _log(log_path, rec)
+                print(json.dumps(rec), flush=True)
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
+        if step < cfg.steps:
+            return out / "last.pt"
+        stage, step, opt_state = 2, 0, None
+        for p in model.ntc.parameters():
+            p.requires_grad_(True)
+        save("stage1.pt")
+        save("last.pt", stage=2, step=0)
+
+    # --- stage 2: NTC only, the rest frozen (DESIGN.md section 2) ---------------------------------
+    nc = cfg.ntc
+    for name, p in model.named_parameters():
+        p.requires_grad_(name.startswith("ntc."))
+    if nc.steps:
+        params = list(model.ntc.parameters())
+        opt = torch.optim.AdamW(params, lr=nc.lr, weight_decay=cfg.weight_decay)
+        if opt_state:
+            opt.load_state_dict(opt_state)
+        conf_net = _Confidence(model)
+        if world > 1:
+            conf_net = nn.parallel.DistributedDataParallel(conf_net)
+        model.eval()
+        model.ntc.train()
+        jit = dataclasses.replace(cfg.jitter, negative_probability=nc.negative_probability)
+        batches = _loader(cfg, mcfg, jit, nc.batch_size, rank, world, step, cfg.seed + 7919)
+        t0 = time.time()
+        while step < nc.steps and done < budget:
+            batch = next(batches)
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16,
+                                                 enabled=cfg.bf16 and not torch.cuda.is_available()):
+                pred = model.predict(batch["template_static"], batch["template_dynamic"], batch["search"])
+            box = decode_argmax(pred["score_map"].float(), pred["size_map"].float(), pred["offset_map"].float())
+            iou = box_iou_cxcywh(box, batch["box"])
+            label = ((iou >= nc.iou_threshold) & (batch["visible"] > 0)).float()
+            conf = conf_net(pred["search_tokens"].float(), pred["dynamic_tokens"].float())[:, 0]
+            loss = nn.functional.binary_cross_entropy(conf.clamp(1e-6, 1 - 1e-6), label)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            done += 1
+            if rank == 0 and (step % cfg.log_every == 0 or step == 1):
+                acc = ((conf > 0.5).float() == label).float().mean().item()
+                rec = {"stage": 2, "step": step, "loss": loss.item(), "positive": label.mean().item(),
+                       "accuracy": acc, "sec_per_step": (time.time() - t0) / done}
+                _log(log_path, rec)
+                print(json.dumps(rec), flush=True)
+            if step % cfg.checkpoint_every == 0 or step == nc.steps:
+                save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
+        if step < nc.steps:
+            return out / "last.pt"
+    model.eval()
+    save("final.pt", train_config=json.dumps(cfg.to_dict(), default=str))
+    if world > 1:
+        dist.barrier()
+    return out / "final.pt"
