@@ -140,8 +140,8 @@ def track_frames(tracker, frames, box, out_txt: Path | None, video: Path | None,
 def cmd_track(args) -> int:
     from .tracker import Tracker
 
-    tracker = Tracker(args.model, intra_op_threads=args.threads)
     src = FrameSource(args.source)
+    tracker = Tracker(args.model, intra_op_threads=args.threads)
     out = Path(args.out) if args.out else None
     summary = track_frames(tracker, iter(src), args.box, out, Path(args.video) if args.video else None,
                            src.fps, len(src) or None, not args.quiet)

@@ -202,9 +202,11 @@ class Tracker:
         """Start tracking the object in ``box`` = (x, y, w, h) of ``frame`` (BGR uint8)."""
         img = as_bgr_frame(frame)
         b = as_box(box, img.shape[:2])
-        template = self._template(img, b)
-        self._state = _State(template, template, b, 0, 0, img.shape[:2])
-        self._last = TrackResult(tuple(float(v) for v in b), 1.0, math.nan, False, True, 0)
+        template = self._template(img, b)  # centred on the box as given, even if it leaves the frame
+        h, w = img.shape[:2]
+        state_box = clip_box(b, w, h, self.clip_margin)
+        self._state = _State(template, template, state_box, 0, 0, (h, w))
+        self._last = TrackResult(tuple(float(v) for v in state_box), 1.0, math.nan, False, True, 0)
 
     def track(self, frame: np.ndarray) -> TrackResult:
         """Locate the target in the next frame."""

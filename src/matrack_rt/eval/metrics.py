@@ -8,8 +8,8 @@ Boxes are (N, 4) arrays of ``(x, y, w, h)``; right = x + w, bottom = y + h.
 - Precision: centres x + (w - 1) / 2, y + (h - 1) / 2; curve at 0..50 px (``<=``); reported at 20 px.
 - Normalized precision: centres divided by the ground-truth (w, h) (+1e-16) before the distance;
   curve at 0..0.50 step 0.01 (``<=``); reported at 0.20.
-- For both precisions, frames whose ground-truth centre does not have both coordinates > 0 get
-  distance -1, a hit at every threshold. The denominator is always all frames.
+- For both precisions, frames whose ground-truth centre (normalized, for P_norm) does not have both
+  coordinates > 0 (NaN included) get distance -1, a hit at every threshold. The denominator is always all frames.
 Some forks differ (UDAT checks only w, h > 0; pytracking forces pred[0] = gt[0]); we follow pysot.
 """
 
@@ -72,7 +72,7 @@ def center_distances(pred: np.ndarray, gt: np.ndarray, normalized: bool = False)
         pc, gc = pc / size, gc / size
     dist = np.sqrt(((pc - gc) ** 2).sum(1))
     with np.errstate(invalid="ignore"):
-        valid = np.all(_centers(gt) > 0, axis=1)
+        valid = np.all(gc > 0, axis=1)  # pysot tests the (normalized, if so) ground-truth centre
     return np.where(valid, dist, -1.0)
 
 

@@ -75,7 +75,7 @@ def filter_vit_checkpoint(
         ("pos_search", search_table, "pos_embed_x"), ("pos_search_o", search_table, "pos_embed_x"),
         ("pos_template", template_table, "pos_embed_z"), ("pos_template_o", template_table, "pos_embed_z"),
     ):
-        if table is not None:
+        if table is not None and table.shape[-1] == model_state[name].shape[-1]:
             out[name] = resample_pos_table(_drop_cls(table), grids[name]).to(model_state[name].dtype)
             used.add(src_key if src_key in src else "pos_embed")
     for key, value in src.items():

@@ -125,6 +125,15 @@ def _dist_setup() -> tuple[int, int]:
     return (dist.get_rank(), world) if world > 1 else (0, 1)
 
 
+def _global_mean(value: torch.Tensor, world: int) -> float:
+    """The loss averaged over ranks (what a single process with the global batch would log)."""
+    if world > 1:
+        value = value.clone()
+        dist.all_reduce(value)
+        value /= world
+    return value.item()
+
+
 class _Predict(nn.Module):
     """What DDP wraps: graph-1 prediction (with logits) of the model."""
 
@@ -163,11 +172,18 @@ def _loader(cfg: TrainConfig, mcfg, jitter: JitterConfig, batch: int, rank: int,
     return iter(torch.utils.data.DataLoader(ds, batch_size=batch, sampler=sampler, **kw))
 
 
-def stage1_loss(out: dict, batch: dict, cfg: TrainConfig) -> tuple[torch.Tensor, dict]:
+def stage1_loss(out: dict, batch: dict, cfg: TrainConfig, world: int = 1) -> tuple[torch.Tensor, dict]:
+    """Loss over the visible samples. Under DDP the sum is divided by the global visible count /
+    world, so the averaged gradient equals one process's on the global batch (as DETR's num_boxes)."""
     vis = batch["visible"]
     box = batch["box"]
     f = out["score_logits"].shape[-1]
-    n_vis = vis.sum().clamp(min=1)
+    n_vis = vis.sum()
+    if world > 1:
+        n_vis = n_vis.clone()
+        dist.all_reduce(n_vis)
+        n_vis = n_vis / world
+    n_vis = n_vis.clamp(min=1)
     logits = out["score_logits"].float()
     ce = (score_ce(logits, gaussian_target(box.clamp(0, 1), f)) * vis).sum() / n_vis
     pred = boxes_at_center(box, out["size_map"].float(), out["offset_map"].float())
@@ -187,7 +203,13 @@ def _log(path: Path, record: dict) -> None:
 
 
 def train(cfg: TrainConfig, max_steps: int | None = None) -> Path:
-    """Run (or resume) both stages; returns the path of the final checkpoint (rank 0 writes it)."""
+    """Run (or resume) both stages; returns the path of the final checkpoint (rank 0 writes it),
+    or of ``last.pt`` when ``max_steps`` stopped the run early."""
+    return run_training(cfg, max_steps)[0]
+
+
+def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, MATrack]:
+    """:func:`train`, also returning this rank's model."""
     rank, world = _dist_setup()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -238,7 +260,7 @@ def train(cfg: TrainConfig, max_steps: int | None = None) -> Path:
             batch = next(batches)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and not torch.cuda.is_available()):
                 pred = net(batch["template_static"], batch["template_dynamic"], batch["search"])
-            loss, parts = stage1_loss(pred, batch, cfg)
+            loss, parts = stage1_loss(pred, batch, cfg, world)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -246,15 +268,17 @@ def train(cfg: TrainConfig, max_steps: int | None = None) -> Path:
             opt.step()
             step += 1
             done += 1
+            if step % cfg.log_every == 0 or step == 1:
+                logged = _global_mean(loss.detach(), world)
             if rank == 0 and (step % cfg.log_every == 0 or step == 1):
-                rec = {"stage": 1, "step": step, "loss": loss.item(), "lr": lr,
+                rec = {"stage": 1, "step": step, "loss": logged, "lr": lr,
                        "sec_per_step": (time.time() - t0) / done, **parts}
                 _log(log_path, rec)
                 print(json.dumps(rec), flush=True)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
         if step < cfg.steps:
-            return out / "last.pt"
+            return out / "last.pt", model
         stage, step, opt_state = 2, 0, None
         for p in model.ntc.parameters():
             p.requires_grad_(True)
@@ -302,9 +326,9 @@ def train(cfg: TrainConfig, max_steps: int | None = None) -> Path:
             if step % cfg.checkpoint_every == 0 or step == nc.steps:
                 save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
         if step < nc.steps:
-            return out / "last.pt"
+            return out / "last.pt", model
     model.eval()
     save("final.pt", train_config=json.dumps(cfg.to_dict(), default=str))
     if world > 1:
         dist.barrier()
-    return out / "final.pt"
+    return out / "final.pt", model

@@ -1,0 +1,354 @@
+#!/usr/bin/env python
+"""End-to-end FPS of the runtime, with the time broken down, and side-by-side references.
+
+    python benchmarks/fps.py [--model M.onnx] [--video V --box x,y,w,h] [--frames 300] [--threads 1,2]
+                             [--variants fp32,int8,int8s,fp16] [--providers CPUExecutionProvider]
+                             [--no-torch] [--peer-nanotrack DIR] [--configs base,small,tiny,edge]
+                             [--drift-sequences K] [--json out.json]
+
+Per model variant x execution provider x thread count: warm-up, then N tracked frames (real decoded
+frames: the synthetic night clip, or your video), p50/p90/p99 latency and FPS end to end, split into
+crop/preprocess, graph 1, NTC graph, decode/postprocess and the rest of the Python around the
+sessions. In the same run: the torch reference model (eager, same frames, same tracker logic) and,
+optionally, OpenCV's TrackerNano with the NanoTrack v2 files, so every ratio comes from one run.
+``--configs`` adds a table of the named configurations (random weights: speed does not depend on
+them) with GFLOPs and the fraction of this machine's measured fp32 MatMul peak each reaches.
+``--drift-sequences K`` adds the AUC of each precision variant on K held-out synthetic sequences.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from matrack_rt import OnnxModel, Tracker, default_model_path
+from matrack_rt.geometry import crop, crop_info, decode_peak
+from matrack_rt.graph_io import ntc_path_for
+
+VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8s": ".int8s", "fp16": ".fp16"}
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "onnxruntime": ort.__version__, "opencv": cv2.__version__, "numpy": np.__version__,
+            "available_providers": ort.get_available_providers(), "platform": platform.platform()}
+
+
+class TimedBackend:
+    """Wraps a backend and records the wall time of every session call."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.metadata = inner.metadata
+        self.g1: list[float] = []
+        self.ntc: list[float] = []
+        self.maps: list[dict] = []
+
+    def run_graph1(self, zs, zd, x):
+        t = time.perf_counter()
+        out = self.inner.run_graph1(zs, zd, x)
+        self.g1.append(time.perf_counter() - t)
+        self.maps.append(out)
+        return out
+
+    def run_ntc(self, st, dt):
+        t = time.perf_counter()
+        out = self.inner.run_ntc(st, dt)
+        self.ntc.append(time.perf_counter() - t)
+        return out
+
+
+def load_frames(args) -> tuple[list[np.ndarray], tuple[float, float, float, float], str]:
+    if args.video:
+        if not args.box:
+            sys.exit("--video needs --box x,y,w,h (the target in its first frame)")
+        cap = cv2.VideoCapture(args.video)
+        frames = []
+        while len(frames) < args.frames + args.warmup + 1:
+            ok, f = cap.read()
+            if not ok:
+                break
+            frames.append(f)
+        if len(frames) < 2:
+            sys.exit(f"cannot read frames from {args.video}")
+        return frames, tuple(float(v) for v in args.box.split(",")), args.video
+    from matrack_rt.synth import EVAL_SEED_BASE, SceneConfig, make_sequence
+
+    seq = make_sequence(EVAL_SEED_BASE + 7, min(args.frames + args.warmup + 1, 400), SceneConfig(backgrounds="procedural"))
+    return seq.frames, tuple(float(v) for v in seq.boxes[0]), f"synthetic night clip {seq.name} (480x360)"
+
+
+def percentiles(xs: list[float]) -> dict:
+    a = np.asarray(xs) * 1000
+    return {"p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
+            "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean())}
+
+
+def bench_tracker(backend, frames, box, n: int, warmup: int) -> dict:
+    """Track ``warmup + n`` frames (cycling the clip), timing each ``track`` call and its parts."""
+    timed = TimedBackend(backend)
+    tracker = Tracker(timed)
+    tracker.init(frames[0], box)
+    seq = frames[1:]
+    total, g1, ntc, crops, decodes = [], [], [], [], []
+    for i in range(warmup + n):
+        if i and i % len(seq) == 0:
+            tracker.init(frames[0], box)
+        f = seq[i % len(seq)]
+        prev = np.array(tracker.last_result.box)
+        n_g1, n_ntc = len(timed.g1), len(timed.ntc)
+        t = time.perf_counter()
+        tracker.track(f)
+        dt = time.perf_counter() - t
+        if i < warmup:
+            continue
+        total.append(dt)
+        g1.append(timed.g1[-1] if len(timed.g1) > n_g1 else 0.0)
+        ntc.append(timed.ntc[-1] if len(timed.ntc) > n_ntc else 0.0)
+        # the crop and the decode of this very frame, re-run standalone to time them
+        m = backend.metadata
+        t = time.perf_counter()
+        crop(f, crop_info(prev, m.search_factor, m.search_size))[None]
+        crops.append(time.perf_counter() - t)
+        out = timed.maps[-1]
+        t = time.perf_counter()
+        decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], tracker.window)
+        decodes.append(time.perf_counter() - t)
+    mean = statistics.fmean
+    tot = mean(total)
+    res = {
+        "frames": n, **percentiles(total), "fps": 1.0 / tot, "fps_p50": 1000.0 / percentiles(total)["p50_ms"],
+        "graph1_ms": 1000 * mean(g1), "ntc_ms": 1000 * mean(ntc), "ntc_runs": int(sum(1 for x in ntc if x > 0)),
+        "crop_ms": 1000 * mean(crops), "decode_ms": 1000 * mean(decodes),
+    }
+    res["outside_sessions_ms"] = 1000 * tot - res["graph1_ms"] - res["ntc_ms"]
+    res["python_other_ms"] = res["outside_sessions_ms"] - res["crop_ms"] - res["decode_ms"]
+    res["outside_sessions_fraction"] = res["outside_sessions_ms"] / (1000 * tot)
+    return res
+
+
+def bench_nanotrack(folder: str, frames, box, n: int, warmup: int) -> dict:
+    from matrack_rt.eval.trackers import TrackerSpec
+
+    t = TrackerSpec("nano", folder).build()
+    t.init(frames[0], box)
+    seq, times = frames[1:], []
+    for i in range(warmup + n):
+        if i and i % len(seq) == 0:
+            t.init(frames[0], box)
+        s = time.perf_counter()
+        t.track(seq[i % len(seq)])
+        if i >= warmup:
+            times.append(time.perf_counter() - s)
+    return {"frames": n, **percentiles(times), "fps": 1.0 / statistics.fmean(times)}
+
+
+def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 20) -> float:
+    """fp32 MatMul throughput of onnxruntime on this machine (the compute ceiling per frame)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = numpy_helper.from_array(np.random.default_rng(0).standard_normal((size, size)).astype(np.float32), "w")
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "w"], ["c"])], "mm",
+                              [helper.make_tensor_value_info("a", TensorProto.FLOAT, [size, size])],
+                              [helper.make_tensor_value_info("c", TensorProto.FLOAT, [size, size])], [w])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    s = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    a = np.random.default_rng(1).standard_normal((size, size)).astype(np.float32)
+    for _ in range(3):
+        s.run(None, {"a": a})
+    t = time.perf_counter()
+    for _ in range(reps):
+        s.run(None, {"a": a})
+    return 2 * size ** 3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
+    import torch
+
+    from matrack_rt.model import build_model, count_flops, count_parameters
+    from matrack_rt.model.export import export_graphs
+
+    peak = matmul_peak_gflops(threads)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            model = build_model(name, seed=0).eval()
+            flops = count_flops(model)
+            g1, _ = export_graphs(model, Path(tmp) / f"{name}.onnx")
+            om = OnnxModel(g1, providers=["CPUExecutionProvider"], intra_op_threads=threads)
+            ins = {k: v.numpy() for k, v in model.example_inputs().items()}
+            n = frames if model.config.embed_dim < 768 else max(5, frames // 10)
+            for _ in range(3):
+                om.run_graph1(**ins)
+            t = time.perf_counter()
+            for _ in range(n):
+                om.run_graph1(**ins)
+            ort_s = (time.perf_counter() - t) / n
+            torch.set_num_threads(threads)
+            with torch.no_grad():
+                tin = model.example_inputs()
+                model.predict(**tin)
+                t = time.perf_counter()
+                for _ in range(max(3, n // 4)):
+                    model.predict(**tin)
+                torch_s = (time.perf_counter() - t) / max(3, n // 4)
+            gflops = flops / 1e9
+            rows.append({"config": name, "params_m": count_parameters(model) / 1e6, "gflops": gflops,
+                         "tokens": model.config.layout.total, "ort_fps": 1 / ort_s, "torch_fps": 1 / torch_s,
+                         "ort_fraction_of_peak": gflops / ort_s / peak, "matmul_peak_gflops": peak,
+                         "threads": threads})
+            print(f"  {name:<6} {rows[-1]['params_m']:6.1f}M {gflops:7.2f} GFLOPs  ort {1 / ort_s:7.1f} FPS "
+                  f"({100 * rows[-1]['ort_fraction_of_peak']:.0f}% of {peak:.0f} GFLOP/s)  torch {1 / torch_s:6.1f} FPS",
+                  flush=True)
+            del om, model
+    return rows
+
+
+def torch_backend_for(meta):
+    import torch
+
+    from matrack_rt.config import MATrackConfig
+    from matrack_rt.model import MATrack
+    from matrack_rt.model.torch_backend import TorchBackend
+
+    torch.manual_seed(0)
+    # Same configuration as the ONNX file; random weights (eager speed does not depend on them).
+    return TorchBackend(MATrack(MATrackConfig.from_dict(meta.config)))
+
+
+def drift(variants: dict[str, Path], k: int) -> dict:
+    from matrack_rt.eval.metrics import dataset_scores, ope_scores
+    from matrack_rt.synth import EVAL_SEED_BASE, make_sequence
+
+    seqs = [make_sequence(EVAL_SEED_BASE + i, 120) for i in range(k)]
+    out = {}
+    for name, path in variants.items():
+        model = OnnxModel(path, providers=["CPUExecutionProvider"])
+        per = []
+        for s in seqs:
+            t = Tracker(model)
+            t.init(s.frames[0], s.boxes[0])
+            boxes = [s.boxes[0]] + [t.track(f).box for f in s.frames[1:]]
+            per.append(ope_scores(np.array(boxes), s.boxes))
+        d = dataset_scores(per)
+        out[name] = {"auc": d["auc"], "precision": d["precision"], "norm_precision": d["norm_precision"], "sequences": k}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", type=Path, help="graph-1 .onnx (default: the shipped model)")
+    ap.add_argument("--video", help="benchmark on this video instead of the synthetic clip")
+    ap.add_argument("--box", help="x,y,w,h of the target in the video's first frame")
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--warmup", type=int, default=30)
+    ap.add_argument("--threads", default="1,2", help="comma-separated intra-op thread counts")
+    ap.add_argument("--providers", help="comma-separated providers (default: every available one)")
+    ap.add_argument("--variants", default="fp32,int8,int8s,fp16", help="precision variants to run when their files exist")
+    ap.add_argument("--no-torch", action="store_true", help="skip the torch reference")
+    ap.add_argument("--peer-nanotrack", help="folder with NanoTrack v2's backbone/head ONNX for cv2.TrackerNano")
+    ap.add_argument("--configs", help="also benchmark these named configurations (random weights)")
+    ap.add_argument("--config-frames", type=int, default=50)
+    ap.add_argument("--drift-sequences", type=int, default=0, help="AUC of each variant on K held-out synthetic sequences")
+    ap.add_argument("--json", type=Path, help="write all results here")
+    args = ap.parse_args(argv)
+
+    model = args.model or default_model_path()
+    frames, box, source = load_frames(args)
+    threads = [int(t) for t in args.threads.split(",")]
+    providers = args.providers.split(",") if args.providers else [p for p in ort.get_available_providers() if p != "AzureExecutionProvider"]
+    variants = {}
+    for v in args.variants.split(","):
+        p = model.with_name(model.name[: -len(".onnx")] + VARIANT_SUFFIX[v] + ".onnx")
+        if p.is_file() and Path(ntc_path_for(str(p))).is_file():
+            variants[v] = p
+    report = {"machine": machine(), "model": str(model), "source": source, "frames": args.frames,
+              "warmup": args.warmup, "results": [], "torch": [], "peer": None, "configs": [], "ratios": {}}
+    print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | onnxruntime {ort.__version__}")
+    print(f"model {model} | {source} | {args.frames} frames after {args.warmup} warm-up")
+    hdr = f"{'variant':<7}{'provider':<24}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
+    print(hdr)
+    for v, path in variants.items():
+        for prov in providers:
+            for th in threads:
+                try:
+                    om = OnnxModel(path, providers=[prov] + (["CPUExecutionProvider"] if prov != "CPUExecutionProvider" else []),
+                                   intra_op_threads=th)
+                except Exception as exc:  # a provider that cannot load this variant is reported, not fatal
+                    report["results"].append({"variant": v, "provider": prov, "threads": th, "error": str(exc)})
+                    continue
+                r = {"variant": v, "provider": prov, "threads": th, "precision": om.metadata.precision,
+                     **bench_tracker(om, frames, box, args.frames, args.warmup)}
+                report["results"].append(r)
+                print(f"{v:<7}{prov:<24}{th:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}"
+                      f"{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}{r['crop_ms']:>6.2f}{r['decode_ms']:>7.3f}"
+                      f"{r['python_other_ms']:>6.2f}{100 * r['outside_sessions_fraction']:>7.1f}%", flush=True)
+                del om
+    if not args.no_torch:
+        try:
+            import torch
+
+            backend = torch_backend_for(OnnxModel(model, providers=["CPUExecutionProvider"]).metadata)
+            for th in threads:
+                torch.set_num_threads(th)
+                r = {"variant": "torch-eager", "threads": th, **bench_tracker(backend, frames, box, max(50, args.frames // 3), 10)}
+                report["torch"].append(r)
+                print(f"{'torch':<7}{'eager (reference)':<24}{th:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}"
+                      f"{r['p99_ms']:>7.2f}{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)
+        except ImportError:
+            print("torch not installed: no torch reference row")
+    if args.peer_nanotrack:
+        r = bench_nanotrack(args.peer_nanotrack, frames, box, args.frames, args.warmup)
+        report["peer"] = {"name": "cv2.TrackerNano (NanoTrack v2)", **r}
+        print(f"{'peer':<7}{'cv2.TrackerNano':<24}{'':>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}")
+    # ratios, all from this run
+    cpu = {(r["variant"], r["threads"]): r for r in report["results"] if r.get("provider") == "CPUExecutionProvider" and "fps" in r}
+    for th in threads:
+        t = next((r for r in report["torch"] if r["threads"] == th), None)
+        if ("fp32", th) in cpu and t:
+            report["ratios"][f"ort_fp32_vs_torch_eager_threads{th}"] = cpu[("fp32", th)]["fps"] / t["fps"]
+        for v in ("int8", "int8s", "fp16"):
+            if (v, th) in cpu and ("fp32", th) in cpu:
+                report["ratios"][f"{v}_vs_fp32_threads{th}"] = cpu[(v, th)]["fps"] / cpu[("fp32", th)]["fps"]
+        if report["peer"] and ("fp32", th) in cpu:
+            report["ratios"][f"ort_fp32_vs_nanotrack_threads{th}"] = cpu[("fp32", th)]["fps"] / report["peer"]["fps"]
+    if report["ratios"]:
+        print("ratios: " + ", ".join(f"{k} {v:.2f}x" for k, v in report["ratios"].items()))
+    if args.configs:
+        print(f"configurations ({max(threads)} threads, graph 1 only, random weights):")
+        report["configs"] = bench_configs(args.configs.split(","), max(threads), args.config_frames)
+    if args.drift_sequences:
+        report["drift"] = drift(variants, args.drift_sequences)
+        for v, d in report["drift"].items():
+            print(f"accuracy {v:<6} AUC {100 * d['auc']:.1f}  P {100 * d['precision']:.1f}  P_norm {100 * d['norm_precision']:.1f}"
+                  f"  ({d['sequences']} held-out synthetic night sequences)")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

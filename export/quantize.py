@@ -1,0 +1,138 @@
+#!/usr/bin/env python
+"""Precision variants of an exported model pair (DESIGN.md section 5).
+
+    python export/quantize.py MODEL.onnx [--int8-dynamic] [--int8-static] [--fp16] [--calib-frames N]
+
+Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and the same model id:
+- ``<stem>.int8.onnx``: dynamic int8, MatMul only, QInt8 weights, after ``quant_pre_process``
+  (quantizing the conv head or using QUInt8 measured slower here);
+- ``<stem>.int8s.onnx``: static QDQ int8 (MatMul), calibrated on real crops the tracker makes while
+  following synthetic night sequences;
+- ``<stem>.fp16.onnx``: fp16 weights via ``onnxruntime.transformers.float16`` with fp32/uint8 I/O
+  (on a CPU this halves the file, not the time).
+The NTC graph is tiny and stays fp32 in every variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+
+def _meta(path: Path) -> dict[str, str]:
+    return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+
+
+def _finish(src_meta: dict[str, str], out: Path, src_ntc: Path, precision: str) -> Path:
+    proto = onnx.load(str(out))
+    del proto.metadata_props[:]
+    for k, v in {**src_meta, "matrack_rt.precision": precision}.items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.save(proto, str(out))
+    ntc = out.with_name(out.name[: -len(".onnx")] + ".ntc.onnx")
+    shutil.copyfile(src_ntc, ntc)
+    return out
+
+
+def calibration_crops(model_path: Path, frames: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Graph-1 feeds recorded while the fp32 model tracks synthetic night sequences (eval seeds
+    far from the benchmark's, so calibration never sees benchmark frames)."""
+    from matrack_rt import OnnxModel, Tracker
+    from matrack_rt.synth import EVAL_SEED_BASE, SceneConfig, make_sequence
+
+    base = OnnxModel(model_path, providers=["CPUExecutionProvider"])
+    feeds: list[dict[str, np.ndarray]] = []
+
+    class Recorder:
+        metadata = base.metadata
+
+        def run_graph1(self, zs, zd, x):
+            feeds.append({"template_static": zs.copy(), "template_dynamic": zd.copy(), "search": x.copy()})
+            return base.run_graph1(zs, zd, x)
+
+        def run_ntc(self, st, dt):
+            return base.run_ntc(st, dt)
+
+    k = 0
+    while len(feeds) < frames:
+        seq = make_sequence(EVAL_SEED_BASE + 900_000 + seed + k, 40, SceneConfig(backgrounds="procedural"))
+        t = Tracker(Recorder())
+        t.init(seq.frames[0], seq.boxes[0])
+        for f in seq.frames[1:]:
+            t.track(f)
+        k += 1
+    return feeds[:frames]
+
+
+def int8_dynamic(model: Path) -> Path:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    out = model.with_name(model.stem + ".int8.onnx")
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(model), str(pre))
+        quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8)
+    return _finish(_meta(model), out, _ntc(model), "int8-dynamic")
+
+
+def int8_static(model: Path, calib_frames: int) -> Path:
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    feeds = calibration_crops(model, calib_frames)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.it = iter(feeds)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    out = model.with_name(model.stem + ".int8s.onnx")
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(model), str(pre))
+        quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["MatMul"],
+                        activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, per_channel=True)
+    return _finish(_meta(model), out, _ntc(model), "int8-static-qdq")
+
+
+def fp16(model: Path) -> Path:
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    out = model.with_name(model.stem + ".fp16.onnx")
+    proto = convert_float_to_float16(onnx.load(str(model)), keep_io_types=True)
+    onnx.save(proto, str(out))
+    return _finish(_meta(model), out, _ntc(model), "fp16")
+
+
+def _ntc(model: Path) -> Path:
+    from matrack_rt.graph_io import ntc_path_for
+
+    return Path(ntc_path_for(str(model)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("model", type=Path, help="graph 1 (fp32) of an exported pair")
+    ap.add_argument("--int8-dynamic", action="store_true")
+    ap.add_argument("--int8-static", action="store_true")
+    ap.add_argument("--fp16", action="store_true")
+    ap.add_argument("--calib-frames", type=int, default=200)
+    args = ap.parse_args(argv)
+    todo = [f for f in ("int8_dynamic", "int8_static", "fp16") if getattr(args, f)] or ["int8_dynamic", "int8_static", "fp16"]
+    for name in todo:
+        out = int8_static(args.model, args.calib_frames) if name == "int8_static" else globals()[name](args.model)
+        print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,126 @@
+import numpy as np
+import pytest
+
+from matrack_rt.errors import InvalidBoxError
+from matrack_rt.eval.metrics import (
+    NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS, center_distances,
+    dataset_scores, ope_scores, overlap_ratio, success_curve,
+)
+
+
+def test_perfect_tracking_scores_one():
+    gt = np.array([[10, 10, 20, 20], [12, 11, 20, 22]], float)
+    s = ope_scores(gt, gt)
+    # IoU 1 > every threshold but 1.0 itself (strict >): 20 of 21 points
+    assert s["auc"] == pytest.approx(20 / 21)
+    assert s["precision"] == 1.0 and s["norm_precision"] == 1.0
+
+
+def test_hand_computed_iou_and_curves():
+    gt = np.array([[1, 1, 10, 10], [1, 1, 10, 10]], float)
+    pred = np.array([[6, 1, 10, 10], [1, 1, 10, 10]], float)  # IoU 50/150 = 1/3, and 1
+    np.testing.assert_allclose(overlap_ratio(pred, gt), [1 / 3, 1.0])
+    curve = success_curve(pred, gt)
+    # thresholds 0, .05, ..., .30 -> both frames (1.0); .35 ... .95 -> one (0.5); 1.0 -> none
+    expect = np.where(SUCCESS_THRESHOLDS < 1 / 3, 1.0, np.where(SUCCESS_THRESHOLDS < 1.0, 0.5, 0.0))
+    np.testing.assert_allclose(curve, expect)
+    s = ope_scores(pred, gt)
+    assert s["auc"] == pytest.approx(expect.mean())
+    # centre distance 5 px for frame 0 -> hit at 20 px
+    assert s["precision"] == 1.0
+    # normalized: 5/10 = 0.5 > 0.2 -> frame 0 misses, frame 1 hits
+    assert s["norm_precision"] == 0.5
+
+
+def test_centres_use_w_minus_one_over_two():
+    gt = np.array([[0, 0, 11, 11]], float)  # centre (5, 5)
+    pred = np.array([[3, 4, 1, 1]], float)  # centre (3, 4): distance sqrt(5)
+    assert center_distances(pred, gt)[0] == pytest.approx(np.sqrt(5))
+
+
+@pytest.mark.parametrize(
+    "bad_gt",
+    [[np.nan, 5, 10, 10], [0, 5, 10, 10], [5, 0, 10, 10], [5, 5, 0, 10], [5, 5, 10, -1]],
+)
+def test_invalid_ground_truth_is_a_miss_for_success(bad_gt):
+    gt = np.array([bad_gt], float)
+    pred = np.array([[5, 5, 10, 10]], float)
+    assert overlap_ratio(pred, gt)[0] == -1
+    assert success_curve(pred, gt).max() == 0.0
+
+
+@pytest.mark.parametrize(
+    "bad_gt, hit",
+    [
+        ([np.nan, 5, 10, 10], True),  # centre NaN -> distance -1 -> hit
+        ([-20, 5, 10, 10], True),  # centre x = -15.5 <= 0 -> hit
+        ([0, 5, 10, 10], False),  # centre x = 4.5 > 0: valid, and the prediction is far
+    ],
+)
+def test_invalid_ground_truth_centre_is_a_hit_for_precision(bad_gt, hit):
+    gt = np.array([bad_gt], float)
+    pred = np.array([[300, 300, 10, 10]], float)
+    s = ope_scores(pred, gt)
+    assert s["precision"] == (1.0 if hit else 0.0)
+
+
+def test_all_frames_in_the_denominator():
+    gt = np.array([[1, 1, 10, 10]] * 4, float)
+    pred = np.array([[1, 1, 10, 10], [np.nan] * 4, [500, 500, 10, 10], [1, 1, 10, 10]], float)
+    assert success_curve(pred, gt)[0] == 0.5  # NaN prediction counts as a miss, not dropped
+
+
+@pytest.mark.parametrize("pred, gt", [(np.zeros((3, 4)), np.zeros((2, 4))), (np.zeros((3, 3)), np.zeros((3, 3)))])
+def test_shape_errors(pred, gt):
+    with pytest.raises(InvalidBoxError):
+        ope_scores(pred, gt)
+
+
+def _reference_ope(pred, gt):
+    """An independent, loop-based implementation of the same rules (written from DESIGN.md sec. 4)."""
+    n = len(gt)
+    ious, d, dn = [], [], []
+    for p, g in zip(pred, gt):
+        if all(v > 0 for v in g):  # NaN fails
+            x1, y1 = max(p[0], g[0]), max(p[1], g[1])
+            x2, y2 = min(p[0] + p[2], g[0] + g[2]), min(p[1] + p[3], g[1] + g[3])
+            inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
+            union = p[2] * p[3] + g[2] * g[3] - inter
+            ious.append(min(1.0, max(0.0, inter / union)) if union > 0 else 0.0)
+        else:
+            ious.append(-1.0)
+        pc = (p[0] + (p[2] - 1) / 2, p[1] + (p[3] - 1) / 2)
+        gc = (g[0] + (g[2] - 1) / 2, g[1] + (g[3] - 1) / 2)
+        ok = gc[0] > 0 and gc[1] > 0
+        d.append(((pc[0] - gc[0]) ** 2 + (pc[1] - gc[1]) ** 2) ** 0.5 if ok else -1.0)
+        pn = (pc[0] / (g[2] + 1e-16), pc[1] / (g[3] + 1e-16))
+        gn = (gc[0] / (g[2] + 1e-16), gc[1] / (g[3] + 1e-16))
+        okn = gn[0] > 0 and gn[1] > 0
+        dn.append(((pn[0] - gn[0]) ** 2 + (pn[1] - gn[1]) ** 2) ** 0.5 if okn else -1.0)
+    auc = np.mean([sum(i > t for i in ious) / n for t in SUCCESS_THRESHOLDS])
+    prec = sum(x <= PRECISION_THRESHOLDS[20] for x in d) / n
+    nprec = sum(x <= NORM_PRECISION_THRESHOLDS[20] for x in dn) / n
+    return auc, prec, nprec
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_agrees_with_an_independent_implementation(seed):
+    rng = np.random.default_rng(seed)
+    n = 200
+    gt = np.column_stack([rng.uniform(-20, 300, n), rng.uniform(-20, 300, n), rng.uniform(-5, 80, n), rng.uniform(-5, 80, n)])
+    gt[rng.random(n) < 0.05] = np.nan
+    pred = gt + rng.normal(0, 15, gt.shape)
+    pred[:, 2:] = np.abs(pred[:, 2:])
+    s = ope_scores(pred, gt)
+    auc, prec, nprec = _reference_ope(pred, gt)
+    assert s["auc"] == pytest.approx(auc, abs=1e-12)
+    assert s["precision"] == pytest.approx(prec, abs=1e-12)
+    assert s["norm_precision"] == pytest.approx(nprec, abs=1e-12)
+
+
+def test_dataset_scores_average_sequences():
+    a = ope_scores(np.array([[0, 0, 10, 10.]]), np.array([[0, 0, 10, 10.]]))
+    b = ope_scores(np.array([[50, 50, 10, 10.]]), np.array([[0, 0, 10, 10.]]))
+    d = dataset_scores([a, b])
+    assert d["auc"] == pytest.approx((a["auc"] + b["auc"]) / 2)
+    np.testing.assert_allclose(d["success_curve"], (a["success_curve"] + b["success_curve"]) / 2)

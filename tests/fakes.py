@@ -1,0 +1,47 @@
+"""A scripted backend for tracker tests: maps are crafted, no network runs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from matrack_rt.session import ModelMetadata
+
+
+def fake_metadata(search=64, template=32, feat=4, low=0.5, high=1.0) -> ModelMetadata:
+    return ModelMetadata(
+        role="backbone_head", model_id="fake", config_name="fake", search_size=search,
+        template_size=template, search_factor=4.0, template_factor=2.0, output_stride=search // feat,
+        feat_size=feat, update_low=low, update_high=high, precision="fp32", exporter_version="test",
+        lost_threshold=None, props={},
+    )
+
+
+class ScriptedBackend:
+    """Each call to run_graph1 pops the next (score, cell, size, confidence) from a script:
+    a peak of ``score`` at ``cell`` (iy, ix) with box size ``size`` (crop-normalized w, h)."""
+
+    def __init__(self, script, feat=4):
+        self.metadata = fake_metadata(feat=feat)
+        self.script = list(script)
+        self.calls = 0
+        self.ntc_calls = 0
+        self.feat = feat
+        self._conf = 0.9
+
+    def run_graph1(self, template_static, template_dynamic, search):
+        assert template_static.shape == (1, 32, 32, 3) and search.shape == (1, 64, 64, 3)
+        score, cell, size, conf = self.script[min(self.calls, len(self.script) - 1)]
+        self.calls += 1
+        f = self.feat
+        s = np.full((1, 1, f, f), 0.01, np.float32)
+        s[0, 0][cell] = score
+        sz = np.zeros((1, 2, f, f), np.float32)
+        sz[0, :, cell[0], cell[1]] = size
+        off = np.full((1, 2, f, f), 0.5, np.float32)
+        self._conf = conf
+        return {"score_map": s, "size_map": sz, "offset_map": off,
+                "search_tokens": np.zeros((1, 4, 8), np.float32), "dynamic_tokens": np.zeros((1, 1, 8), np.float32)}
+
+    def run_ntc(self, search_tokens, dynamic_tokens):
+        self.ntc_calls += 1
+        return self._conf

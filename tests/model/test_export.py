@@ -1,0 +1,84 @@
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from conftest import MICRO, well_conditioned  # noqa: E402
+from matrack_rt.geometry import decode_peak  # noqa: E402
+from matrack_rt.graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, ntc_path_for  # noqa: E402
+from matrack_rt.model import build_model  # noqa: E402
+from matrack_rt.model.export import export_graphs  # noqa: E402
+
+
+def parity(model, g1_path, seeds, tol=1e-4):
+    s1 = ort.InferenceSession(str(g1_path), providers=["CPUExecutionProvider"])
+    s2 = ort.InferenceSession(ntc_path_for(str(g1_path)), providers=["CPUExecutionProvider"])
+    for seed in seeds:
+        inp = model.example_inputs(generator=torch.Generator().manual_seed(seed))
+        with torch.no_grad():
+            ref = model(**inp)
+        got = dict(zip(GRAPH1_OUTPUTS, s1.run(list(GRAPH1_OUTPUTS), {k: inp[k].numpy() for k in GRAPH1_INPUTS})))
+        (got["confidence"],) = s2.run(["confidence"], {"search_tokens": got["search_tokens"],
+                                                       "dynamic_tokens": got["dynamic_tokens"]})
+        # graph 2 also on the torch tokens, so its own error is measured without graph 1's
+        (conf_ref_in,) = s2.run(["confidence"], {"search_tokens": ref["search_tokens"].numpy(),
+                                                 "dynamic_tokens": ref["dynamic_tokens"].numpy()})
+        for name, r in ref.items():
+            r = r.numpy()
+            err = np.abs(got[name] - r).max() / max(1.0, float(np.abs(r).max()))
+            assert err <= tol, f"{name}: {err:.2e} > {tol} (seed {seed})"
+        assert abs(float(conf_ref_in.ravel()[0]) - float(ref["confidence"])) <= tol
+        b_ref, _, _ = decode_peak(ref["score_map"][0, 0].numpy(), ref["size_map"][0].numpy(), ref["offset_map"][0].numpy())
+        b_ort, _, _ = decode_peak(got["score_map"][0, 0], got["size_map"][0], got["offset_map"][0])
+        np.testing.assert_allclose(b_ort, b_ref, atol=1e-4)
+
+
+def test_micro_parity(micro_export):
+    model, g1 = micro_export
+    parity(model, g1, seeds=[1, 2, 3])
+
+
+def test_edge_parity(edge_export):
+    model, g1 = edge_export
+    parity(model, g1, seeds=[5, 6, 7])
+
+
+def test_metadata_and_shared_model_id(edge_export):
+    _, g1 = edge_export
+    m1, m2 = onnx.load(str(g1)), onnx.load(ntc_path_for(str(g1)))
+    p1 = {p.key: p.value for p in m1.metadata_props}
+    p2 = {p.key: p.value for p in m2.metadata_props}
+    assert p1["matrack_rt.model_id"] == p2["matrack_rt.model_id"]
+    assert p1["matrack_rt.role"] == "backbone_head" and p2["matrack_rt.role"] == "ntc"
+    for key, value in (("config_name", "edge"), ("search_size", "128"), ("template_size", "64"),
+                       ("output_stride", "16"), ("update_low", "0.5"), ("update_high", "1.0")):
+        assert p1[f"matrack_rt.{key}"] == value
+    assert 17 <= m1.opset_import[0].version <= 20
+    onnx.checker.check_model(m1, full_check=True)
+    inputs = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in m1.graph.input}
+    assert inputs == {"template_static": [1, 64, 64, 3], "template_dynamic": [1, 64, 64, 3], "search": [1, 128, 128, 3]}
+
+
+def test_export_leaves_model_in_eval_and_ids_differ_between_weights(tmp_path):
+    a = build_model(MICRO, seed=0)
+    g1a, _ = export_graphs(a, tmp_path / "a.onnx")
+    assert not a.training
+    b = build_model(MICRO, seed=1)
+    g1b, _ = export_graphs(b, tmp_path / "b.onnx")
+    ida = {p.key: p.value for p in onnx.load(str(g1a)).metadata_props}["matrack_rt.model_id"]
+    idb = {p.key: p.value for p in onnx.load(str(g1b)).metadata_props}["matrack_rt.model_id"]
+    assert ida != idb
+
+
+def test_bad_opset_rejected(tmp_path):
+    with pytest.raises(ValueError, match="17..20"):
+        export_graphs(build_model(MICRO, seed=0), tmp_path / "x.onnx", opset=23)
+
+
+@pytest.mark.slow
+def test_base_parity(tmp_path):
+    model = well_conditioned(build_model("base", seed=0).eval())
+    g1, _ = export_graphs(model, tmp_path / "base.onnx")
+    parity(model, g1, seeds=[1, 2])

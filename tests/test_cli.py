@@ -1,0 +1,121 @@
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from matrack_rt.cli import main
+from matrack_rt.synth import SceneConfig, make_sequence, write_dataset
+
+SMALL = SceneConfig(width=160, height=120, backgrounds="procedural")
+
+
+@pytest.fixture
+def clip_folder(tmp_path):
+    seq = make_sequence(1_000_100, 12, SMALL)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(seq.frames):
+        cv2.imwrite(str(folder / f"{i:04d}.png"), f)
+    return folder, seq
+
+
+def test_track_image_folder_writes_one_box_per_frame_and_a_video(clip_folder, micro_export, tmp_path, capsys):
+    folder, seq = clip_folder
+    _, g1 = micro_export
+    box = ",".join(f"{v:.1f}" for v in seq.boxes[0])
+    rc = main(["track", str(folder), "--box", box, "--model", str(g1), "--out", str(tmp_path / "b.txt"),
+               "--video", str(tmp_path / "v.mp4"), "--quiet"])
+    assert rc == 0
+    lines = (tmp_path / "b.txt").read_text().splitlines()
+    assert len(lines) == 12 and all(len(line.split(",")) == 4 for line in lines)
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    assert "tracked 12 frames" in capsys.readouterr().out
+
+
+def test_track_video_file(clip_folder, micro_export, tmp_path):
+    folder, seq = clip_folder
+    _, g1 = micro_export
+    video = tmp_path / "in.mp4"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (160, 120))
+    for f in seq.frames:
+        w.write(f)
+    w.release()
+    assert main(["track", str(video), "--box", "10,10,20,20", "--model", str(g1), "--out", str(tmp_path / "b.txt"), "--quiet"]) == 0
+    assert len((tmp_path / "b.txt").read_text().splitlines()) == 12
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["track", "/no/such/source", "--box", "1,2,3,4", "--model", "{model}"], "neither a video"),
+        (["track", "{folder}", "--box", "1,2,0,4", "--model", "{model}"], "width and height"),
+        (["track", "{folder}", "--box", "1,2,3,4", "--model", "/no/model.onnx"], "not found"),
+        (["info", "/no/model.onnx"], "not found"),
+    ],
+)
+def test_cli_errors_are_one_clear_line(args, message, clip_folder, micro_export, capsys):
+    folder, _ = clip_folder
+    rc = main([a.replace("{folder}", str(folder)).replace("{model}", str(micro_export[1])) for a in args])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bad_box_syntax_is_rejected_by_argparse(clip_folder):
+    folder, _ = clip_folder
+    with pytest.raises(SystemExit):
+        main(["track", str(folder), "--box", "1,2,3"])
+
+
+def test_info_prints_metadata(micro_export, capsys):
+    _, g1 = micro_export
+    assert main(["info", str(g1)]) == 0
+    out = capsys.readouterr().out
+    assert "matrack_rt.model_id" in out and "matrack_rt.search_size" in out and "template_static" in out
+
+
+def test_eval_writes_results_resumes_and_report_recomputes(micro_export, tmp_path, capsys):
+    _, g1 = micro_export
+    root, results = tmp_path / "night", tmp_path / "results"
+    names = write_dataset(root, 2, 8, cfg=SMALL)
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", str(g1), "--name", "ours",
+                 "--results", str(results), "--workers", "2", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "P_norm" in out and "ours" in out
+    for n in names:
+        lines = (results / "synthetic" / "ours" / f"{n}.txt").read_text().splitlines()
+        assert len(lines) == 8
+        assert len((results / "synthetic" / "ours" / f"{n}_time.txt").read_text().splitlines()) == 8
+    # resume: a finished sequence is skipped (its file is left untouched)
+    first = results / "synthetic" / "ours" / f"{names[0]}.txt"
+    first.write_text("\n".join(["1,1,1,1"] * 8) + "\n")
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", str(g1), "--name", "ours",
+                 "--results", str(results), "--quiet"]) == 0
+    assert first.read_text().startswith("1,1,1,1")
+    # the do-nothing baseline through the same runner, then a report of both from files alone
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--tracker", "static",
+                 "--results", str(results), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--json", str(tmp_path / "t.json")]) == 0
+    out = capsys.readouterr().out
+    assert "ours" in out and "FirstBox" in out
+    assert (tmp_path / "t.json").is_file()
+
+
+def test_opencv_mil_runs_through_the_runner(tmp_path):
+    from matrack_rt.eval.runner import run_dataset, score_results
+    from matrack_rt.eval.datasets import load_dataset
+    from matrack_rt.eval.trackers import TrackerSpec
+
+    root = tmp_path / "night"
+    write_dataset(root, 1, 6, cfg=SMALL)
+    out = run_dataset(TrackerSpec("mil"), "synthetic", root, tmp_path / "res", progress=False)
+    s = score_results(out, load_dataset("synthetic", root))
+    assert 0 <= s["auc"] <= 1 and s["fps"] > 0
+
+
+def test_console_script_entry_point():
+    out = subprocess.run([sys.executable, "-m", "matrack_rt.cli", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "demo" in out.stdout and "track" in out.stdout

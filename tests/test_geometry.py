@@ -1,0 +1,89 @@
+import numpy as np
+import pytest
+
+from matrack_rt.geometry import (
+    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, iou_xywh,
+)
+
+
+def test_crop_region_follows_sample_target():
+    info = crop_info((10, 20, 30, 40), 2.0, 64)
+    side = np.ceil(np.sqrt(30 * 40) * 2.0)
+    assert info.scale == pytest.approx(64 / side)
+    assert info.x0 == pytest.approx(25 - side / 2)
+    assert info.y0 == pytest.approx(40 - side / 2)
+
+
+@pytest.mark.parametrize("box", [(40.0, 30.0, 20.0, 10.0), (0.5, 0.5, 3.0, 2.0), (85.0, 60.0, 14.0, 19.0)])
+def test_crop_maps_a_bright_square_to_where_to_crop_says(box, rng):
+    frame = (rng.random((100, 120, 3)) * 40).astype(np.uint8)
+    x, y, w, h = (int(v) for v in (30, 40, 16, 16))
+    frame[y:y + h, x:x + w] = 255
+    info = crop_info(box, 4.0, 128)
+    out = crop(frame, info)
+    expect = info.to_crop(np.array([x, y, w, h], float))
+    ys, xs = np.nonzero(out[..., 0] > 200)
+    if expect[0] + expect[2] <= 0 or expect[0] >= 128 or expect[1] + expect[3] <= 0 or expect[1] >= 128:
+        assert xs.size == 0
+        return
+    # bright pixels lie inside the predicted square, within one output pixel (bilinear edges)
+    assert xs.min() >= expect[0] - 1 and xs.max() <= expect[0] + expect[2] + 1
+    assert ys.min() >= expect[1] - 1 and ys.max() <= expect[1] + expect[3] + 1
+
+
+def test_crop_pads_with_zeros_outside_the_frame():
+    frame = np.full((50, 50, 3), 200, np.uint8)
+    out = crop(frame, crop_info((0, 0, 10, 10), 4.0, 64))
+    assert out[0, 0].tolist() == [0, 0, 0]
+    assert out[-1, -1].tolist() == [200, 200, 200]
+
+
+def test_crop_info_roundtrip(rng):
+    info = crop_info(rng.uniform(1, 50, 4), 4.0, 128)
+    b = rng.uniform(0, 100, 4)
+    np.testing.assert_allclose(info.to_frame(info.to_crop(b)), b, atol=1e-9)
+
+
+def test_hanning_window_matches_ostrack():
+    w = hanning_window(16)
+    k = np.arange(1, 17)
+    h = 0.5 * (1 - np.cos(2 * np.pi * k / 17))
+    np.testing.assert_allclose(w, np.outer(h, h), rtol=1e-6)
+    assert w.shape == (16, 16) and w.min() > 0
+
+
+def test_decode_peak_on_a_hand_made_map():
+    f = 8
+    score = np.zeros((f, f), np.float32)
+    score[5, 2] = 0.9  # row 5 (y), column 2 (x)
+    score[0, 0] = 0.95  # stronger but at the corner: the window suppresses it
+    size = np.zeros((2, f, f), np.float32)
+    size[:, 5, 2] = (0.25, 0.5)
+    off = np.zeros((2, f, f), np.float32)
+    off[:, 5, 2] = (0.5, 0.25)
+    box, peak, raw = decode_peak(score, size, off, hanning_window(f))
+    np.testing.assert_allclose(box, [(2 + 0.5) / 8, (5 + 0.25) / 8, 0.25, 0.5])
+    assert raw == pytest.approx(0.9)
+    assert peak == pytest.approx(0.9 * hanning_window(f)[5, 2])
+    box_nowin, _, raw2 = decode_peak(score, size, off, None)
+    assert raw2 == pytest.approx(0.95) and box_nowin[0] == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize(
+    "box, expected",
+    [
+        ((10, 10, 20, 20), (10, 10, 20, 20)),
+        ((-5, -5, 20, 20), (0, 0, 15, 15)),
+        ((95, 10, 20, 20), (95, 10, 5, 20)),
+        ((150, 10, 20, 20), (98, 10, 2, 20)),  # fully right of the frame: keeps `margin` px inside
+        ((10, 10, 0.5, 0.5), (10, 10, 2, 2)),  # tiny: at least margin
+    ],
+)
+def test_clip_box(box, expected):
+    np.testing.assert_allclose(clip_box(box, 100, 80, margin=2.0), expected)
+
+
+def test_cxcywh_and_iou():
+    np.testing.assert_allclose(cxcywh_to_xywh([5, 5, 4, 2]), [3, 4, 4, 2])
+    assert iou_xywh(np.array([0, 0, 2, 2]), np.array([1, 0, 2, 2]))[0] == pytest.approx(1 / 3)
+    assert iou_xywh(np.array([0, 0, 0, 2]), np.array([0, 0, 0, 2]))[0] == 0.0

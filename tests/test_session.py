@@ -1,0 +1,103 @@
+import shutil
+
+import numpy as np
+import pytest
+
+from matrack_rt import MATrackError, ModelFileError, ModelMismatchError, OnnxModel, Tracker
+from matrack_rt.graph_io import ntc_path_for
+from matrack_rt.session import default_providers
+
+onnx = pytest.importorskip("onnx")
+
+
+def _set_meta(src, dst, **changes):
+    proto = onnx.load(str(src))
+    for p in proto.metadata_props:
+        if p.key in changes:
+            p.value = changes[p.key]
+    onnx.save(proto, str(dst))
+
+
+def test_default_providers_end_with_cpu():
+    provs = default_providers()
+    assert provs[-1] == "CPUExecutionProvider" and "AzureExecutionProvider" not in provs
+
+
+def test_missing_model_file(tmp_path):
+    with pytest.raises(ModelFileError, match="not found") as info:
+        Tracker(tmp_path / "nope.onnx")
+    assert isinstance(info.value, OSError)
+
+
+def test_missing_ntc_graph(micro_export, tmp_path):
+    _, g1 = micro_export
+    shutil.copy(g1, tmp_path / "alone.onnx")
+    with pytest.raises(ModelFileError, match="NTC graph not found"):
+        OnnxModel(tmp_path / "alone.onnx")
+
+
+@pytest.mark.parametrize("content", [b"", b"\x00\x01garbage" * 100, b"<html>not a model</html>"])
+def test_corrupt_model_file(tmp_path, content):
+    path = tmp_path / "bad.onnx"
+    path.write_bytes(content)
+    shutil.copy(path, tmp_path / "bad.ntc.onnx")
+    with pytest.raises(ModelFileError, match="cannot load"):
+        OnnxModel(path)
+
+
+def test_onnx_file_that_is_not_a_matrack_graph(tmp_path):
+    from onnx import TensorProto, helper
+
+    node = helper.make_node("Identity", ["a"], ["b"])
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("a", TensorProto.FLOAT, [1])],
+                              [helper.make_tensor_value_info("b", TensorProto.FLOAT, [1])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(model, str(tmp_path / "other.onnx"))
+    onnx.save(model, str(tmp_path / "other.ntc.onnx"))
+    with pytest.raises(ModelFileError, match="not a matrack-rt graph"):
+        OnnxModel(tmp_path / "other.onnx")
+
+
+def test_pair_with_different_model_ids(micro_export, tmp_path):
+    _, g1 = micro_export
+    shutil.copy(g1, tmp_path / "m.onnx")
+    _set_meta(ntc_path_for(str(g1)), tmp_path / "m.ntc.onnx", **{"matrack_rt.model_id": "0123456789abcdef"})
+    with pytest.raises(ModelMismatchError, match="do not belong together"):
+        OnnxModel(tmp_path / "m.onnx")
+
+
+def test_swapped_roles(micro_export, tmp_path):
+    _, g1 = micro_export
+    with pytest.raises(ModelMismatchError, match="roles"):
+        OnnxModel(ntc_path_for(str(g1)), g1)
+
+
+def test_inputs_that_contradict_metadata(micro_export, tmp_path):
+    _, g1 = micro_export
+    _set_meta(g1, tmp_path / "m.onnx", **{"matrack_rt.search_size": "128", "matrack_rt.feat_size": "8"})
+    shutil.copy(ntc_path_for(str(g1)), tmp_path / "m.ntc.onnx")
+    with pytest.raises(ModelMismatchError, match="metadata implies"):
+        OnnxModel(tmp_path / "m.onnx")
+
+
+def test_explicit_ntc_path_and_unknown_provider(micro_export, tmp_path):
+    _, g1 = micro_export
+    shutil.copy(ntc_path_for(str(g1)), tmp_path / "elsewhere.onnx")
+    m = OnnxModel(g1, tmp_path / "elsewhere.onnx", providers=["CPUExecutionProvider"])
+    assert m.active_providers == ["CPUExecutionProvider"]
+    with pytest.raises(MATrackError, match="not available"):
+        OnnxModel(g1, providers=["NoSuchExecutionProvider"])
+
+
+def test_model_argument_of_wrong_type():
+    with pytest.raises(ModelFileError, match="path"):
+        Tracker(12345)
+
+
+def test_sessions_run_on_random_inputs(micro_export, rng):
+    _, g1 = micro_export
+    m = OnnxModel(g1)
+    t = (rng.random((1, 32, 32, 3)) * 255).astype(np.uint8)
+    out = m.run_graph1(t, t, (rng.random((1, 64, 64, 3)) * 255).astype(np.uint8))
+    assert out["score_map"].shape == (1, 1, 4, 4)
+    assert 0 < m.run_ntc(out["search_tokens"], out["dynamic_tokens"]) < 1

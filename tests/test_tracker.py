@@ -1,0 +1,226 @@
+import threading
+
+import numpy as np
+import pytest
+
+from fakes import ScriptedBackend
+from matrack_rt import (
+    BoxTypeError, ConfigError, FrameTypeError, InvalidBoxError, InvalidFrameError, MATrackError,
+    NotInitializedError, OnnxModel, Tracker, TrackResult,
+)
+
+CENTER = (2, 2)  # with offset 0.5 -> crop centre (2.5 / 4) = 0.625 of the crop
+
+
+def frame(rng, h=120, w=160, c=3):
+    shape = (h, w) if c is None else (h, w, c)
+    return (rng.random(shape) * 255).astype(np.uint8)
+
+
+def test_track_before_init_raises():
+    t = Tracker(ScriptedBackend([(0.9, CENTER, (0.1, 0.1), 0.9)]))
+    with pytest.raises(NotInitializedError):
+        t.track(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(MATrackError):
+        t.update(np.zeros((10, 10, 3), np.uint8))
+
+
+BAD_FRAMES = [
+    (None, FrameTypeError, "numpy array"),
+    ([[1, 2, 3]], FrameTypeError, "numpy array"),
+    ("frame.jpg", FrameTypeError, "numpy array"),
+    (np.zeros((0, 10, 3), np.uint8), InvalidFrameError, "empty"),
+    (np.zeros((10,), np.uint8), InvalidFrameError, "shape"),
+    (np.zeros((10, 10, 5), np.uint8), InvalidFrameError, "shape"),
+    (np.zeros((10, 10, 3), np.float32), FrameTypeError, "uint8"),
+    (np.zeros((10, 10, 3), np.uint16), FrameTypeError, "uint8"),
+    (np.zeros((50, 50, 3), np.uint8), InvalidFrameError, "size changed"),
+]
+
+
+@pytest.mark.parametrize("bad, exc, message", BAD_FRAMES)
+def test_bad_frames_raise_and_leave_state_intact(bad, exc, message, rng):
+    script = [(0.9, CENTER, (0.2, 0.2), 0.9)]
+    good = frame(rng)
+    t, ref = Tracker(ScriptedBackend(script)), Tracker(ScriptedBackend(script))
+    for tr in (t, ref):
+        tr.init(good, (60, 40, 20, 20))
+        tr.track(good)
+    with pytest.raises(exc, match=message) as info:
+        t.track(bad)
+    assert isinstance(info.value, MATrackError)
+    assert isinstance(info.value, (ValueError, TypeError))
+    assert t.track(good) == ref.track(good)  # as if the bad call never happened
+
+
+BAD_BOXES = [
+    ((10, 10, 0, 5), InvalidBoxError, "> 0"),
+    ((10, 10, -3, 5), InvalidBoxError, "> 0"),
+    ((10, 10, float("nan"), 5), InvalidBoxError, "finite"),
+    ((10, 10, float("inf"), 5), InvalidBoxError, "finite"),
+    ((10, 10, 5), InvalidBoxError, "4 values"),
+    ((10, 10, 5, 5, 1), InvalidBoxError, "4 values"),
+    ("10,10,5,5", BoxTypeError, "sequence"),
+    (None, BoxTypeError, "sequence"),
+    (42, BoxTypeError, "sequence"),
+    (("a", 1, 2, 3), BoxTypeError, "numbers"),
+    ((500, 10, 5, 5), InvalidBoxError, "outside"),
+    ((-50, 10, 20, 5), InvalidBoxError, "outside"),
+]
+
+
+@pytest.mark.parametrize("box, exc, message", BAD_BOXES)
+def test_bad_boxes_raise_and_keep_the_previous_target(box, exc, message, rng):
+    script = [(0.9, CENTER, (0.2, 0.2), 0.9)]
+    good = frame(rng)
+    t, ref = Tracker(ScriptedBackend(script)), Tracker(ScriptedBackend(script))
+    t.init(good, (60, 40, 20, 20))
+    ref.init(good, (60, 40, 20, 20))
+    with pytest.raises(exc, match=message):
+        t.init(good, box)
+    assert t.track(good) == ref.track(good)
+
+
+@pytest.mark.parametrize("bad_first", [None, np.zeros((4, 4, 7), np.uint8)])
+def test_bad_init_frame_leaves_tracker_uninitialized(bad_first):
+    t = Tracker(ScriptedBackend([(0.9, CENTER, (0.2, 0.2), 0.9)]))
+    with pytest.raises(MATrackError):
+        t.init(bad_first, (1, 1, 2, 2))
+    assert not t.initialized
+
+
+@pytest.mark.parametrize("shape", [(120, 160), (120, 160, 1), (120, 160, 4)])
+def test_gray_and_bgra_frames_are_converted(shape, rng):
+    script = [(0.9, CENTER, (0.2, 0.2), 0.9)]
+    raw = (rng.random(shape) * 255).astype(np.uint8)
+    t = Tracker(ScriptedBackend(script))
+    t.init(raw, (60, 40, 20, 20))
+    r = t.track(raw)
+    assert isinstance(r, TrackResult) and r.ok
+
+
+def test_result_box_follows_the_peak_and_is_float(rng):
+    # search crop: side = ceil(sqrt(20*20)*4) = 80 px centred at (70, 50) -> 64 px crop, scale 0.8
+    t = Tracker(ScriptedBackend([(0.9, (1, 3), (0.25, 0.125), 0.9)]), hanning=False)
+    f = frame(rng)
+    t.init(f, (60, 40, 20, 20))
+    r = t.track(f)
+    side = 80.0
+    cx = 70 - side / 2 + (3 + 0.5) / 4 * side
+    cy = 50 - side / 2 + (1 + 0.5) / 4 * side
+    w, h = 0.25 * side, 0.125 * side
+    np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
+    assert all(isinstance(v, float) for v in r.box)
+    ok, box = t.update(f)
+    assert ok is True and box == t.last_result.box
+
+
+def test_lost_target_keeps_the_box_and_recovers(rng):
+    present = (0.9, CENTER, (0.2, 0.2), 0.9)
+    gone = (0.05, (0, 0), (0.5, 0.5), 0.9)  # flat, low map with its peak on clutter
+    t = Tracker(ScriptedBackend([present, present, gone, gone, gone, present]), lost_threshold=0.2)
+    f = frame(rng)
+    t.init(f, (60, 40, 20, 20))
+    r1 = t.track(f)
+    r2 = t.track(f)
+    assert r1.ok and r2.ok
+    lost = [t.track(f) for _ in range(3)]
+    assert all(not r.ok for r in lost)
+    assert all(r.box == r2.box for r in lost)  # stays put instead of jumping to clutter
+    assert not any(r.template_updated for r in lost)
+    assert t.getTrackingScore() < 0.2
+    assert t.track(f).ok
+
+
+def test_ntc_update_rule_band_and_interval(rng):
+    f = frame(rng)
+    confs = [0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.6, 0.9, 0.9]
+    script = [(0.9, CENTER, (0.2, 0.2), c) for c in confs]
+    backend = ScriptedBackend(script)
+    t = Tracker(backend, min_update_interval=2, update_band=(0.5, 0.8))
+    t.init(f, (60, 40, 20, 20))
+    results = [t.track(f) for _ in confs]
+    # frame 1: interval not reached (1 < 2) -> NTC not run
+    assert np.isnan(results[0].confidence) and not results[0].template_updated
+    # frame 2: 0.2 is not in [0.5, 0.8]; frame 3: 0.9 not in the band; ...; frame 7: 0.6 -> update
+    updated = [r.frame_index for r in results if r.template_updated]
+    assert updated == [7]
+    assert results[6].confidence == pytest.approx(0.6)
+    assert backend.ntc_calls == sum(not np.isnan(r.confidence) for r in results)
+
+
+def test_default_band_updates_on_high_confidence_and_template_changes(rng):
+    f = frame(rng)
+    backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.95)] * 12)
+    t = Tracker(backend, min_update_interval=10)
+    t.init(f, (60, 40, 20, 20))
+    before = t._state.template_dynamic.copy()
+    results = [t.track(f) for _ in range(12)]
+    assert [r.frame_index for r in results if r.template_updated] == [10]
+    assert not np.array_equal(before, t._state.template_dynamic)
+    np.testing.assert_array_equal(t._state.template_static, before)  # the static one never changes
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"update_band": (0.8, 0.3)}, "update_band"),
+        ({"update_band": (0.3,)}, "update_band"),
+        ({"min_update_interval": 0}, "min_update_interval"),
+        ({"lost_threshold": 1.5}, "lost_threshold"),
+        ({"hanning": "yes"}, "hanning"),
+        ({"clip_margin": -1}, "clip_margin"),
+    ],
+)
+def test_invalid_options(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        Tracker(ScriptedBackend([(0.9, CENTER, (0.2, 0.2), 0.9)]), **kwargs)
+
+
+@pytest.mark.parametrize("box", [(0, 0, 3, 3), (157, 117, 3, 3), (-5, 50, 10, 10), (100, 110, 40, 30), (80, 60, 1.5, 2.5)])
+@pytest.mark.parametrize("lost_threshold", [0.0, None])
+def test_tiny_and_border_targets_track(box, lost_threshold, micro_export, rng):
+    _, g1 = micro_export
+    t = Tracker(str(g1), providers=["CPUExecutionProvider"], lost_threshold=lost_threshold)
+    f = frame(rng)
+    t.init(f, box)
+    for _ in range(5):
+        r = t.track(f)
+        x, y, w, h = r.box
+        assert w > 0 and h > 0 and 0 <= x <= 160 and 0 <= y <= 120
+        assert x + w <= 160 + 1e-9 and y + h <= 120 + 1e-9
+
+
+def test_one_model_serves_many_trackers_in_threads(micro_export, rng):
+    """Instances are not thread-safe, but instances sharing one OnnxModel may run in parallel
+    threads and give exactly the answers they give alone."""
+    _, g1 = micro_export
+    model = OnnxModel(g1, providers=["CPUExecutionProvider"], intra_op_threads=1)
+    frames = [frame(rng) for _ in range(15)]
+    boxes = [(20, 20, 30, 20), (90, 60, 16, 24), (50, 80, 10, 10), (120, 10, 25, 25)]
+
+    def run(box):
+        t = Tracker(model)
+        t.init(frames[0], box)
+        return [t.track(f).box for f in frames[1:]]
+
+    alone = [run(b) for b in boxes]
+    threaded = [None] * len(boxes)
+
+    def worker(i):
+        threaded[i] = run(boxes[i])
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(len(boxes))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert threaded == alone
+
+
+def test_reset_requires_init_again(rng):
+    t = Tracker(ScriptedBackend([(0.9, CENTER, (0.2, 0.2), 0.9)]))
+    t.init(frame(rng), (60, 40, 20, 20))
+    t.reset()
+    with pytest.raises(NotInitializedError):
+        t.track(frame(rng))

@@ -1,0 +1,120 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from matrack_rt.errors import ConfigError  # noqa: E402
+from matrack_rt.model import load_checkpoint, read_checkpoint  # noqa: E402
+from matrack_rt.train import TrainConfig, train  # noqa: E402
+from matrack_rt.train.losses import gaussian_target, siou_loss  # noqa: E402
+
+TINY_MODEL = {"search_size": 64, "template_size": 32, "embed_dim": 32, "depth": 2, "num_heads": 2,
+              "mhb_heads": 2, "aktg_hidden": 8, "head_channels": [16, 8, 8, 8], "ntc_dim": 16}
+
+
+def tiny_config(out, **over):
+    d = {"name": "smoke", "model": "edge", "model_overrides": TINY_MODEL, "out_dir": str(out), "steps": 25,
+         "batch_size": 8, "lr": 1e-3, "num_workers": 0, "log_every": 1, "checkpoint_every": 10,
+         "l1_weight": 5.0, "threads": 1, "sources": [{"kind": "synthetic", "weight": 1.0,
+                                                      "options": {"width": 160, "height": 120}}],
+         "ntc": {"steps": 3, "batch_size": 8}}
+    d.update(over)
+    return TrainConfig.from_dict(d)
+
+
+def read_log(out):
+    return [json.loads(line) for line in (Path(out) / "log.jsonl").read_text().splitlines()]
+
+
+def test_training_smoke_loss_falls_and_both_stages_run(tmp_path):
+    final = train(tiny_config(tmp_path))
+    log = read_log(tmp_path)
+    s1 = [r["loss"] for r in log if r["stage"] == 1]
+    assert len(s1) == 25
+    assert sum(s1[-5:]) / 5 < 0.8 * sum(s1[:5]) / 5
+    assert [r["step"] for r in log if r["stage"] == 2] == [1, 2, 3]
+    model = load_checkpoint(final)
+    assert not model.training and model.config.search_size == 64
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path):
+    cfg = tiny_config(tmp_path, steps=12, ntc={"steps": 0})
+    train(cfg, max_steps=10)  # killed after 10 steps (checkpoint at 10)
+    assert read_checkpoint(tmp_path / "last.pt")["step"] == 10
+    train(cfg)
+    steps = [r["step"] for r in read_log(tmp_path) if r["stage"] == 1]
+    assert steps[-2:] == [11, 12] and (tmp_path / "final.pt").is_file()
+
+
+@pytest.mark.parametrize("bad, message", [({"steps": -1}, "steps"), ({"sources": []}, "sources"),
+                                          ({"lerning_rate": 1}, "unknown"), ({"model": "huge"}, "unknown configuration")])
+def test_bad_training_config(tmp_path, bad, message):
+    with pytest.raises(ConfigError, match=message):
+        tiny_config(tmp_path, **bad)
+
+
+def test_siou_is_zero_for_identical_boxes_and_grows_with_distance():
+    t = torch.tensor([[0.5, 0.5, 0.2, 0.3]])
+    assert float(siou_loss(t, t)) == pytest.approx(0.0, abs=1e-5)
+    near, far = torch.tensor([[0.52, 0.5, 0.2, 0.3]]), torch.tensor([[0.7, 0.6, 0.2, 0.3]])
+    assert 0 < float(siou_loss(near, t)) < float(siou_loss(far, t))
+
+
+def test_gaussian_target_peaks_at_the_centre_cell():
+    g = gaussian_target(torch.tensor([[0.3, 0.8, 0.1, 0.1]]), 8).reshape(8, 8)
+    assert float(g.sum()) == pytest.approx(1.0)
+    iy, ix = divmod(int(g.argmax()), 8)
+    assert (iy, ix) == (6, 2)
+
+
+DDP_SCRIPT = """
+import json, os, sys, torch
+from matrack_rt.train import TrainConfig
+from matrack_rt.train.trainer import run_training
+cfg = TrainConfig.from_dict(json.loads(open(sys.argv[1]).read()))
+_, model = run_training(cfg)
+torch.save(model.state_dict(), os.path.join(cfg.out_dir, f"rank{os.environ.get('RANK', '0')}.pt"))
+"""
+
+
+def test_torchrun_two_ranks_match_each_other_and_a_single_process(tmp_path):
+    torchrun = str(Path(sys.executable).parent / "torchrun")
+    assert Path(torchrun).exists(), "torchrun comes with torch; it must be beside the interpreter"
+    script = tmp_path / "run.py"
+    script.write_text(DDP_SCRIPT)
+    # a small lr keeps the two runs on the same trajectory (Adam's first steps amplify the tiny
+    # differences below into sign flips); wrong sample sharding would still show as a loss gap
+    common = {"steps": 4, "ntc": {"steps": 0}, "checkpoint_every": 100, "bf16": False, "lr": 1e-5}
+    ddp_dir, single_dir = tmp_path / "ddp", tmp_path / "single"
+    (tmp_path / "ddp.json").write_text(json.dumps({**tiny_config(ddp_dir, batch_size=4, **common).to_dict()}))
+    (tmp_path / "single.json").write_text(json.dumps({**tiny_config(single_dir, batch_size=8, **common).to_dict()}))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([torchrun, "--nproc_per_node", "2", "--master_port", "29533", str(script), str(tmp_path / "ddp.json")],
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run([sys.executable, str(script), str(tmp_path / "single.json")], capture_output=True, text=True,
+                       env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    w0 = torch.load(ddp_dir / "rank0.pt", weights_only=True)
+    w1 = torch.load(ddp_dir / "rank1.pt", weights_only=True)
+    # Parameters are bit-identical; BatchNorm running statistics are per-rank buffers (DDP
+    # broadcasts rank 0's at each forward, and rank 0 writes the checkpoints).
+    params = [k for k in w0 if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert len(params) > 100
+    for k in params:
+        torch.testing.assert_close(w0[k], w1[k], rtol=0, atol=0, msg=f"ranks differ in {k}")
+    ddp_loss = [r["loss"] for r in read_log(ddp_dir)]
+    single_loss = [r["loss"] for r in read_log(single_dir)]
+    assert len(ddp_loss) == len(single_loss) == 4
+    # Same global samples. The head's BatchNorm normalizes with per-rank statistics (4 samples,
+    # not 8; SyncBatchNorm needs a GPU) and that alone moves a step's loss by a few percent, so:
+    # step 1 tightly, every step loosely, and the mean over steps in between.
+    assert abs(ddp_loss[0] - single_loss[0]) <= 0.02 * single_loss[0], (ddp_loss, single_loss)
+    for a, b in zip(ddp_loss, single_loss):
+        assert abs(a - b) <= 0.1 * b, (ddp_loss, single_loss)
+    assert abs(sum(ddp_loss) - sum(single_loss)) <= 0.03 * sum(single_loss), (ddp_loss, single_loss)
