@@ -103,10 +103,10 @@ def percentiles(xs: list[float]) -> dict:
             "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean())}
 
 
-def bench_tracker(backend, frames, box, n: int, warmup: int) -> dict:
+def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
     """Track ``warmup + n`` frames (cycling the clip), timing each ``track`` call and its parts."""
     timed = TimedBackend(backend)
-    tracker = Tracker(timed)
+    tracker = Tracker(timed, **options)
     tracker.init(frames[0], box)
     seq = frames[1:]
     total, g1, ntc, crops, decodes = [], [], [], [], []
@@ -225,6 +225,59 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
     return rows
 
 
+def _graph1_latency(path: Path, threads: int, level, n: int, iobinding: bool = False) -> float:
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.graph_optimization_level = level
+    s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    feed = {i.name: rng.integers(0, 256, i.shape, dtype=np.uint8) for i in s.get_inputs()}
+    names = [o.name for o in s.get_outputs()]
+    if iobinding:
+        b = s.io_binding()
+        for k, v in feed.items():
+            b.bind_cpu_input(k, v)
+        for o in names:
+            b.bind_output(o, "cpu")
+        call = lambda: s.run_with_iobinding(b)  # noqa: E731
+    else:
+        call = lambda: s.run(names, feed)  # noqa: E731
+    for _ in range(10):
+        call()
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        call()
+        ts.append(time.perf_counter() - t)
+    return 1000 * float(np.median(ts))
+
+
+def ablations(path: Path, frames, box, threads: int, n: int) -> dict:
+    """Measured alternatives to what the runtime does (the 'before' of each speed decision)."""
+    lv = ort.GraphOptimizationLevel
+    out = {f"graph1_p50_ms_opt_{name}": _graph1_latency(path, threads, level, n)
+           for name, level in (("all", lv.ORT_ENABLE_ALL), ("basic", lv.ORT_ENABLE_BASIC), ("disabled", lv.ORT_DISABLE_ALL))}
+    out["graph1_p50_ms_iobinding"] = _graph1_latency(path, threads, lv.ORT_ENABLE_ALL, n, iobinding=True)
+    # Normalization in numpy instead of inside the graph: the per-frame work it would add outside
+    # the session (search crop only; templates could be cached).
+    om = OnnxModel(path, providers=["CPUExecutionProvider"], intra_op_threads=threads)
+    m = om.metadata
+    x = crop(frames[1], crop_info(np.array(box), m.search_factor, m.search_size))
+    mean = np.array([0.485, 0.456, 0.406], np.float32) * 255
+    inv = 1.0 / (np.array([0.229, 0.224, 0.225], np.float32) * 255)
+    t = time.perf_counter()
+    for _ in range(n):
+        y = cv2.cvtColor(x, cv2.COLOR_BGR2RGB).astype(np.float32)
+        np.ascontiguousarray(((y - mean) * inv).transpose(2, 0, 1)[None])
+    out["numpy_normalize_search_ms"] = 1000 * (time.perf_counter() - t) / n
+    # The NTC graph on every frame instead of only when an update is possible.
+    every = bench_tracker(om, frames, box, n, 10, min_update_interval=1)
+    default = bench_tracker(om, frames, box, n, 10)
+    out["fps_ntc_every_frame"] = every["fps"]
+    out["fps_ntc_when_update_possible"] = default["fps"]
+    return out
+
+
 def torch_backend_for(meta):
     import torch
 
@@ -271,6 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--configs", help="also benchmark these named configurations (random weights)")
     ap.add_argument("--config-frames", type=int, default=50)
     ap.add_argument("--drift-sequences", type=int, default=0, help="AUC of each variant on K held-out synthetic sequences")
+    ap.add_argument("--ablations", action="store_true", help="also measure the alternatives the runtime rejected")
     ap.add_argument("--json", type=Path, help="write all results here")
     args = ap.parse_args(argv)
 
@@ -312,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
             backend = torch_backend_for(OnnxModel(model, providers=["CPUExecutionProvider"]).metadata)
             for th in threads:
                 torch.set_num_threads(th)
-                r = {"variant": "torch-eager", "threads": th, **bench_tracker(backend, frames, box, max(50, args.frames // 3), 10)}
+                r = {"variant": "torch-eager", "threads": th, **bench_tracker(backend, frames, box, max(10, args.frames // 3), min(10, args.warmup))}
                 report["torch"].append(r)
                 print(f"{'torch':<7}{'eager (reference)':<24}{th:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}"
                       f"{r['p99_ms']:>7.2f}{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)
@@ -338,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.configs:
         print(f"configurations ({max(threads)} threads, graph 1 only, random weights):")
         report["configs"] = bench_configs(args.configs.split(","), max(threads), args.config_frames)
+    if args.ablations:
+        report["ablations"] = ablations(model, frames, box, max(threads), args.frames)
+        print("ablations: " + ", ".join(f"{k} {v:.2f}" for k, v in report["ablations"].items()))
     if args.drift_sequences:
         report["drift"] = drift(variants, args.drift_sequences)
         for v, d in report["drift"].items():

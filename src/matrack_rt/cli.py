@@ -1,4 +1,4 @@
-"""``matrack-rt``: one command, with subcommands demo, track, info, eval, report, synth and train."""
+"""``matrack-rt``: one command, with subcommands demo, track, info, eval, report, synth, darken and train."""
 
 from __future__ import annotations
 
@@ -200,6 +200,16 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_darken(args) -> int:
+    from .eval.darken import darken_sequences
+    from .eval.datasets import load_dataset
+
+    names = darken_sequences(load_dataset(args.dataset, args.root, args.sequences), args.out, args.seed, args.strength)
+    print(f"wrote night versions of {len(names)} sequences to {args.out} (UAVDark135 layout; "
+          f"eval with --dataset uavdark135 --root {args.out})")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .eval.metrics import ope_scores
     from .synth import EVAL_SEED_BASE, SceneConfig, make_sequence
@@ -286,6 +296,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=360)
     p.add_argument("--backgrounds", default="procedural", choices=["procedural", "natural", "mixed"])
     p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("darken", help="write a night version of a dataset with the low-light model")
+    p.add_argument("out")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--root", required=True)
+    p.add_argument("--sequences", nargs="*")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--strength", type=float, default=1.0, help="0 = dusk .. 1 = full night range")
+    p.set_defaults(func=cmd_darken)
 
     p = sub.add_parser("train", help="train the reference model (torch extra)")
     p.add_argument("--config", required=True, help="training config (TOML)")

@@ -16,28 +16,17 @@ from ..graph_io import (
     FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
     ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
 )
-from .matrack import MATrack
+from .matrack import ConfidenceView, MATrack, PredictView
 
 DEFAULT_OPSET = 17  # portable: opset 23+ emits the Attention op unknown to older runtimes / TensorRT
 
 
-class _Graph1(nn.Module):
-    def __init__(self, model: MATrack) -> None:
-        super().__init__()
-        self.model = model
+class _Graph1(PredictView):
+    """Graph 1: the prediction's outputs in GRAPH1_OUTPUTS order (the logits stay out)."""
 
     def forward(self, template_static, template_dynamic, search):
-        out = self.model.predict(template_static, template_dynamic, search)
+        out = super().forward(template_static, template_dynamic, search)
         return tuple(out[k] for k in GRAPH1_OUTPUTS)
-
-
-class _Graph2(nn.Module):
-    def __init__(self, model: MATrack) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, search_tokens, dynamic_tokens):
-        return self.model.confidence(search_tokens, dynamic_tokens)
 
 
 def model_id(model: MATrack) -> str:
@@ -110,7 +99,7 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
     for module, args, path, names_in, names_out, role in (
         # Wrappers in eval too: the exporter restores each wrapper's mode recursively afterwards.
         (_Graph1(model).eval(), args1, g1_path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, ROLE_BACKBONE),
-        (_Graph2(model).eval(), args2, g2_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_NTC),
+        (ConfidenceView(model).eval(), args2, g2_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_NTC),
     ):
         tmp = path.with_name(path.name + ".tmp")
         _export(module, args, tmp, names_in, names_out, opset)

@@ -150,6 +150,28 @@ class MATrack(nn.Module):
         }
 
 
+class PredictView(nn.Module):
+    """``model.predict`` as a module's forward (what DDP and the exporter wrap)."""
+
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
+        return self.model.predict(template_static, template_dynamic, search)
+
+
+class ConfidenceView(nn.Module):
+    """``model.confidence`` (graph 2) as a module's forward."""
+
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, search_tokens, dynamic_tokens) -> torch.Tensor:
+        return self.model.confidence(search_tokens, dynamic_tokens)
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 

@@ -28,6 +28,7 @@ class JitterConfig:
     template_center: float = 0.0
     flip_probability: float = 0.5
     blur_probability: float = 0.1
+    color_jitter: float = 0.2  # per-crop brightness/contrast/channel-gain jitter amplitude
     negative_probability: float = 0.0  # search crop away from the target (NTC stage)
 
 
@@ -62,6 +63,9 @@ def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: n
     ):
         info = crop_info(_jittered_box(box, sj, cj, rng), factor, size)
         img = crop(frame, info)
+        if jit.color_jitter:
+            gain = 1.0 + jit.color_jitter * rng.uniform(-1, 1, 3)
+            img = np.clip(img * gain + 20 * jit.color_jitter * rng.uniform(-1, 1), 0, 255).astype(np.uint8)
         if rng.random() < jit.blur_probability:
             img = cv2.GaussianBlur(img, (3, 3), float(rng.uniform(0.3, 1.2)))
         crops.append((img, info))

@@ -25,6 +25,7 @@ from torch import nn
 from ..config import get_config
 from ..errors import ConfigError
 from ..model import MATrack, load_pretrained_vit, read_checkpoint, save_checkpoint
+from ..model.matrack import ConfidenceView, PredictView
 from .data import JitterConfig, PairDataset, ShardedSampler
 from .losses import (
     box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, score_ce, siou_loss,
@@ -134,26 +135,6 @@ def _global_mean(value: torch.Tensor, world: int) -> float:
     return value.item()
 
 
-class _Predict(nn.Module):
-    """What DDP wraps: graph-1 prediction (with logits) of the model."""
-
-    def __init__(self, model: MATrack) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, template_static, template_dynamic, search):
-        return self.model.predict(template_static, template_dynamic, search)
-
-
-class _Confidence(nn.Module):
-    def __init__(self, model: MATrack) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, search_tokens, dynamic_tokens):
-        return self.model.confidence(search_tokens, dynamic_tokens)
-
-
 def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float) -> float:
     lr = cfg_lr * (factor if step >= int(drop_at * total) else 1.0)
     if warmup and step < warmup:
@@ -239,6 +220,11 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         if rank == 0:
             save_checkpoint(out / tag, model, **extra)
 
+    def report(record: dict) -> None:
+        if rank == 0:
+            _log(log_path, record)
+            print(json.dumps(record), flush=True)
+
     # --- stage 1 ---------------------------------------------------------------------------------
     if stage == 1:
         for p in model.ntc.parameters():
@@ -247,7 +233,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         if opt_state:
             opt.load_state_dict(opt_state)
-        net = _Predict(model)
+        net = PredictView(model)  # what DDP wraps: prediction with logits
         if world > 1:
             net = nn.parallel.DistributedDataParallel(net)
         model.train()
@@ -269,12 +255,8 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             step += 1
             done += 1
             if step % cfg.log_every == 0 or step == 1:
-                logged = _global_mean(loss.detach(), world)
-            if rank == 0 and (step % cfg.log_every == 0 or step == 1):
-                rec = {"stage": 1, "step": step, "loss": logged, "lr": lr,
-                       "sec_per_step": (time.time() - t0) / done, **parts}
-                _log(log_path, rec)
-                print(json.dumps(rec), flush=True)
+                report({"stage": 1, "step": step, "loss": _global_mean(loss.detach(), world), "lr": lr,
+                        "sec_per_step": (time.time() - t0) / done, **parts})
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
         if step < cfg.steps:
@@ -294,7 +276,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         opt = torch.optim.AdamW(params, lr=nc.lr, weight_decay=cfg.weight_decay)
         if opt_state:
             opt.load_state_dict(opt_state)
-        conf_net = _Confidence(model)
+        conf_net = ConfidenceView(model)
         if world > 1:
             conf_net = nn.parallel.DistributedDataParallel(conf_net)
         model.eval()
@@ -317,12 +299,11 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             opt.step()
             step += 1
             done += 1
-            if rank == 0 and (step % cfg.log_every == 0 or step == 1):
-                acc = ((conf > 0.5).float() == label).float().mean().item()
-                rec = {"stage": 2, "step": step, "loss": loss.item(), "positive": label.mean().item(),
-                       "accuracy": acc, "sec_per_step": (time.time() - t0) / done}
-                _log(log_path, rec)
-                print(json.dumps(rec), flush=True)
+            if step % cfg.log_every == 0 or step == 1:
+                acc = ((conf > 0.5).float() == label).float().mean()
+                report({"stage": 2, "step": step, "loss": _global_mean(loss.detach(), world),
+                        "positive": _global_mean(label.mean(), world), "accuracy": _global_mean(acc, world),
+                        "sec_per_step": (time.time() - t0) / done})
             if step % cfg.checkpoint_every == 0 or step == nc.steps:
                 save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
         if step < nc.steps:
