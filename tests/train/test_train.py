@@ -118,3 +118,18 @@ def test_torchrun_two_ranks_match_each_other_and_a_single_process(tmp_path):
     for a, b in zip(ddp_loss, single_loss):
         assert abs(a - b) <= 0.1 * b, (ddp_loss, single_loss)
     assert abs(sum(ddp_loss) - sum(single_loss)) <= 0.03 * sum(single_loss), (ddp_loss, single_loss)
+
+
+def test_compact_checkpoint_resumes_in_a_new_folder(tmp_path):
+    from matrack_rt.train.trainer import compact_checkpoint
+
+    cfg = tiny_config(tmp_path / "a", steps=20, ntc={"steps": 0})
+    train(cfg, max_steps=10)
+    small = compact_checkpoint(tmp_path / "a" / "last.pt", tmp_path / "small.pt")
+    ck = read_checkpoint(small)
+    assert "optimizer" not in ck and ck["step"] == 10
+    assert all(v.dtype == torch.float16 for v in ck["state_dict"].values() if v.is_floating_point())
+    assert small.stat().st_size < (tmp_path / "a" / "last.pt").stat().st_size
+    cfg2 = tiny_config(tmp_path / "b", steps=12, ntc={"steps": 0}, resume_from=str(small))
+    train(cfg2)
+    assert [r["step"] for r in read_log(tmp_path / "b")] == [11, 12]

@@ -1,16 +1,26 @@
-"""``python -m matrack_rt.train CONFIG [--max-steps N]``: what ``matrack-rt train`` runs (torchrun-friendly)."""
+"""``python -m matrack_rt.train CONFIG [--max-steps N]``: what ``matrack-rt train`` runs (torchrun-friendly).
+
+``python -m matrack_rt.train --compact SRC DST`` writes a small resumable copy of a checkpoint
+(fp16 weights, stage and step), for ``resume_from`` in a later run.
+"""
 
 import argparse
 
-from .trainer import TrainConfig, train
+from .trainer import TrainConfig, compact_checkpoint, train
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m matrack_rt.train")
-    ap.add_argument("config", help="training config (TOML)")
+    ap.add_argument("config", nargs="?", help="training config (TOML)")
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (resumable)")
+    ap.add_argument("--compact", nargs=2, metavar=("SRC", "DST"), help="write a compact resumable checkpoint")
     args = ap.parse_args(argv)
-    print(train(TrainConfig.load(args.config), max_steps=args.max_steps))
+    if args.compact:
+        print(compact_checkpoint(*args.compact))
+    elif args.config:
+        print(train(TrainConfig.load(args.config), max_steps=args.max_steps))
+    else:
+        ap.error("give a CONFIG, or --compact SRC DST")
 
 
 if __name__ == "__main__":

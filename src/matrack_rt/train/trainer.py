@@ -77,6 +77,7 @@ class TrainConfig:
     siou_weight: float = 2.0
     l1_weight: float = 0.0
     init_from: str = ""  # a timm/MAE/OSTrack/OTETrack ViT checkpoint
+    resume_from: str = ""  # a (compact) checkpoint to continue from when out_dir holds no last.pt
     sources: tuple[SourceConfig, ...] = (SourceConfig("synthetic", 3.0), SourceConfig("still", 1.0))
     jitter: JitterConfig = JitterConfig()
     ntc: NTCStageConfig = NTCStageConfig()
@@ -133,6 +134,18 @@ def _global_mean(value: torch.Tensor, world: int) -> float:
         dist.all_reduce(value)
         value /= world
     return value.item()
+
+
+def compact_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """A small resumable copy of a training checkpoint: fp16 weights, stage and step, no optimizer
+    state (AdamW's moments re-estimate within a few dozen steps). About a quarter of ``last.pt``."""
+    ckpt = read_checkpoint(src)
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"config": ckpt["config"], "state_dict": state, "stage": ckpt.get("stage", 1),
+                "step": ckpt.get("step", 0)}, dst)
+    return dst
 
 
 def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float) -> float:
@@ -205,12 +218,13 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             print(f"init_from {cfg.init_from}: {len(report.missing)} missing, {len(report.unexpected)} unexpected keys")
     last = out / "last.pt"
     stage, step, opt_state = 1, 0, None
-    if last.is_file():
-        ckpt = read_checkpoint(last)
+    source = last if last.is_file() else Path(cfg.resume_from) if cfg.resume_from else None
+    if source is not None:
+        ckpt = read_checkpoint(source)
         model.load_state_dict(ckpt["state_dict"])
-        stage, step, opt_state = ckpt["stage"], ckpt["step"], ckpt.get("optimizer")
+        stage, step, opt_state = ckpt.get("stage", 1), ckpt.get("step", 0), ckpt.get("optimizer")
         if rank == 0:
-            print(f"resuming {last}: stage {stage}, step {step}")
+            print(f"resuming {source}: stage {stage}, step {step}")
     (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     log_path = out / "log.jsonl"
     budget = max_steps if max_steps is not None else math.inf
