@@ -252,7 +252,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             net = nn.parallel.DistributedDataParallel(net)
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
-        t0 = time.time()
+        t0, done0 = time.time(), done
         while step < cfg.steps and done < budget:
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor)
             for g in opt.param_groups:
@@ -270,7 +270,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             done += 1
             if step % cfg.log_every == 0 or step == 1:
                 report({"stage": 1, "step": step, "loss": _global_mean(loss.detach(), world), "lr": lr,
-                        "sec_per_step": (time.time() - t0) / done, **parts})
+                        "sec_per_step": (time.time() - t0) / (done - done0), **parts})
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
         if step < cfg.steps:
@@ -297,7 +297,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         model.ntc.train()
         jit = dataclasses.replace(cfg.jitter, negative_probability=nc.negative_probability)
         batches = _loader(cfg, mcfg, jit, nc.batch_size, rank, world, step, cfg.seed + 7919)
-        t0 = time.time()
+        t0, done0 = time.time(), done
         while step < nc.steps and done < budget:
             batch = next(batches)
             with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16,
@@ -317,7 +317,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
                 acc = ((conf > 0.5).float() == label).float().mean()
                 report({"stage": 2, "step": step, "loss": _global_mean(loss.detach(), world),
                         "positive": _global_mean(label.mean(), world), "accuracy": _global_mean(acc, world),
-                        "sec_per_step": (time.time() - t0) / done})
+                        "sec_per_step": (time.time() - t0) / (done - done0)})
             if step % cfg.checkpoint_every == 0 or step == nc.steps:
                 save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
         if step < nc.steps:
