@@ -39,14 +39,20 @@ def test_base_has_707_tokens_and_about_100m_parameters():
     assert 90e6 < count_parameters(model) < 105e6  # DESIGN: an OTETrack-style ViT-B lands near 90-100M
 
 
+def _with_xo_perturbed(model, seed, scale):
+    """Random tokens, and a copy whose O-patch search tokens (x_o) differ."""
+    tokens = _tokens(model, seed)
+    changed = tokens.clone()
+    a, b = model.config.layout.span("x_o")
+    changed[:, a:b] += scale * torch.randn(1, b - a, tokens.shape[-1])
+    return tokens, changed, (a, b)
+
+
 def test_single_block_keeps_search_groups_apart():
     """Even block: x attends to {x, z_s, z_d} only, so changing x_o leaves x's outputs unchanged."""
     model = build_model(MICRO, seed=1).eval()
     lay = model.config.layout
-    tokens = _tokens(model, 0)
-    changed = tokens.clone()
-    a, b = lay.span("x_o")
-    changed[:, a:b] += torch.randn(1, b - a, tokens.shape[-1])
+    tokens, changed, (a, b) = _with_xo_perturbed(model, 0, 1.0)
     even, odd = model._groups
     for groups in (even, odd):
         block = model.blocks[0]
@@ -59,10 +65,7 @@ def test_single_block_keeps_search_groups_apart():
 def test_two_consecutive_blocks_connect_search_groups_through_templates():
     model = build_model(MICRO, seed=1).eval()
     lay = model.config.layout
-    tokens = _tokens(model, 1)
-    changed = tokens.clone()
-    a, b = lay.span("x_o")
-    changed[:, a:b] += 10 * torch.randn(1, b - a, tokens.shape[-1])
+    tokens, changed, _ = _with_xo_perturbed(model, 1, 10.0)
     even, odd = model._groups
 
     def two(t):
