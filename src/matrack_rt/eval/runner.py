@@ -7,6 +7,7 @@ file exists is skipped, so an interrupted run resumes. Files are written whole o
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -79,7 +80,9 @@ def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str 
     else:
         threads = max(1, (os.cpu_count() or 1) // workers)
         spec_w = TrackerSpec(spec.kind, spec.model, spec.name, threads if spec.kind == "matrack" else 0)
-        with ProcessPoolExecutor(workers) as pool:
+        # spawn, not fork: a forked child inherits onnxruntime/torch thread pools mid-state and can
+        # deadlock (seen in CI after the parent had run sessions)
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_run_one, spec_w, s, str(out), threads) for s in todo]
             for f in as_completed(futures):
                 f.result()
