@@ -78,11 +78,11 @@ def test_two_consecutive_blocks_connect_search_groups_through_templates():
 
 def test_aktg_map_in_unit_interval_deterministic_in_eval_noisy_in_training():
     gate = AdaptiveKeyTokenGate(head_dim=8, hidden=8)
-    local = gate.local(torch.randn(2, 3, 20, 8))
+    local = gate.local(torch.randn(2, 3, 20, 8)).detach()
     gate.eval()
     m1, m2 = gate(local), gate(local)
     assert m1.shape == (2, 3, 20)
-    assert float(m1.min()) >= 0 and float(m1.max()) <= 1
+    assert m1.min().item() >= 0 and m1.max().item() <= 1
     torch.testing.assert_close(m1, m2, rtol=0, atol=0)
     gate.train()
     assert (gate(local) - gate(local)).abs().max() > 1e-4  # Gumbel noise
