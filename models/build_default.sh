@@ -7,10 +7,15 @@ export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4294967296   # halves the CPU 
 # 1. train (resumes from runs/edge_synth/last.pt when interrupted)
 python -m matrack_rt.train configs/edge_synth.toml
 
-# 2. export both graphs, then the int8 variant
-python export/export_onnx.py --checkpoint runs/edge_synth/final.pt --out models --name matrack_edge \
-  --lost-threshold "${LOST_THRESHOLD:-0.2}"
+# 2. choose the lost threshold on validation seeds (disjoint from the test set), export both graphs
+#    with it, then the int8 variant and the compact resumable checkpoint
+matrack-rt synth data/synth_night_val --sequences 10 --frames 120 --backgrounds mixed --first-seed 5000
+python export/export_onnx.py --checkpoint runs/edge_synth/final.pt --out runs/edge_synth/onnx --name matrack_edge
+thr=$(python benchmarks/lost_threshold_sweep.py runs/edge_synth/onnx/matrack_edge.onnx data/synth_night_val \
+      | python -c "import json, sys; print(json.load(sys.stdin)['best_lost_threshold'])")
+python export/export_onnx.py --checkpoint runs/edge_synth/final.pt --out models --name matrack_edge --lost-threshold "$thr"
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
+python -m matrack_rt.train --compact runs/edge_synth/final.pt checkpoints/edge_synth.pt
 
 # 3. held-out synthetic night set (evaluation seeds, never trained on) and the real Crossing sequence
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
@@ -28,5 +33,5 @@ matrack-rt report results --dataset otb --root ../shared/data/Crossing --json re
 matrack-rt report results/night --dataset uavdark135 --root data/crossing_night --json results/crossing_night.json
 
 # 4. speed, side by side in one run
-python benchmarks/fps.py --peer-nanotrack ../shared/peers/nanotrack_v2 --drift-sequences 10 \
-  --configs base,small,tiny,edge --json benchmarks/results/fps_cpu.json
+python benchmarks/fps.py --peer-nanotrack ../shared/peers/nanotrack_v2 --drift-sequences 10 --ablations \
+  --configs base,small,tiny,edge --config-frames 30 --json benchmarks/results/fps_cpu.json

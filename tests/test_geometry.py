@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from matrack_rt.geometry import (
-    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, iou_xywh,
+    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window,
 )
 
 
@@ -83,7 +83,5 @@ def test_clip_box(box, expected):
     np.testing.assert_allclose(clip_box(box, 100, 80, margin=2.0), expected)
 
 
-def test_cxcywh_and_iou():
+def test_cxcywh_to_xywh():
     np.testing.assert_allclose(cxcywh_to_xywh([5, 5, 4, 2]), [3, 4, 4, 2])
-    assert iou_xywh(np.array([0, 0, 2, 2]), np.array([1, 0, 2, 2]))[0] == pytest.approx(1 / 3)
-    assert iou_xywh(np.array([0, 0, 0, 2]), np.array([0, 0, 0, 2]))[0] == 0.0

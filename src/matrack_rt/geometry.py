@@ -96,14 +96,3 @@ def clip_box(box, width: int, height: int, margin: float) -> np.ndarray:
     x2 = min(max(x + w, x1 + m), float(width))
     y2 = min(max(y + h, y1 + m), float(height))
     return np.array([x1, y1, x2 - x1, y2 - y1])
-
-
-def iou_xywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of (N, 4) boxes row by row (0 where either box is empty)."""
-    a, b = np.atleast_2d(a).astype(np.float64), np.atleast_2d(b).astype(np.float64)
-    lt = np.maximum(a[:, :2], b[:, :2])
-    rb = np.minimum(a[:, :2] + a[:, 2:], b[:, :2] + b[:, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=1)
-    union = np.prod(a[:, 2:], axis=1) + np.prod(b[:, 2:], axis=1) - inter
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, inter / union, 0.0)
