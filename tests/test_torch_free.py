@@ -14,6 +14,8 @@ builtins.__import__ = guarded
 import numpy as np
 from matrack_rt import Tracker
 from matrack_rt.synth import make_sequence, SceneConfig
+from matrack_rt.eval import ope_scores
+import matrack_rt.weights
 seq = make_sequence(1_000_001, 6, SceneConfig(width=200, height=150, backgrounds="procedural"))
 t = Tracker(sys.argv[1])
 t.init(seq.frames[0], seq.boxes[0])

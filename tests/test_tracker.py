@@ -112,7 +112,8 @@ def test_result_box_follows_the_peak_and_is_float(rng):
     np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
     assert all(isinstance(v, float) for v in r.box)
     ok, box = t.update(f)
-    assert ok is True and box == t.last_result.box
+    assert ok is True and box == tuple(round(v) for v in t.last_result.box)
+    assert all(type(v) is int for v in box)
 
 
 def test_lost_target_keeps_the_box_and_recovers(rng):

@@ -8,7 +8,7 @@ __version__ = "0.1.0"
 
 from .errors import (  # noqa: E402
     BoxTypeError, ConfigError, DatasetError, FrameTypeError, InvalidBoxError, InvalidFrameError,
-    MATrackError, ModelFileError, ModelMismatchError, NotInitializedError,
+    MATrackError, ModelFileError, ModelMismatchError, NotInitializedError, WeightsError,
 )
 
 from .session import ModelMetadata, OnnxModel, default_providers  # noqa: E402
@@ -18,5 +18,5 @@ __all__ = [
     "__version__", "Tracker", "TrackResult", "OnnxModel", "ModelMetadata", "default_providers",
     "default_model_path", "MATrackError", "InvalidFrameError", "FrameTypeError", "InvalidBoxError",
     "BoxTypeError", "NotInitializedError", "ModelFileError", "ModelMismatchError", "ConfigError",
-    "DatasetError",
+    "DatasetError", "WeightsError",
 ]

@@ -15,6 +15,8 @@ from .errors import ConfigError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+# "patch": the paper's O-ViT patch conv; "mobilenet_v2": ImageNet MobileNetV2 to stride 8 (ours).
+STEMS = ("patch", "mobilenet_v2")
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,10 @@ class MATrackConfig:
         ntc_dim: width of the NTC projections.
         update_low, update_high: NTC update band [low, high] for s_c (DESIGN.md section 2).
         gumbel_tau: temperature of the AKTG Gumbel-softmax (training only).
+        stem: how pixels become tokens. ``"patch"`` is the paper's O-ViT patch embedding (one
+            16x16 conv with stride 8). ``"mobilenet_v2"`` (ours, for edge models) is ImageNet
+            MobileNetV2's stride-8 stage followed by a 2x2 conv with stride 1: the same 16 px / 8 px
+            grid of ordinary and O-patches, with pretrained features under it.
     """
 
     name: str
@@ -82,6 +88,7 @@ class MATrackConfig:
     gumbel_tau: float = 1.0
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
+    stem: str = "patch"
     # Fixed by the O-ViT: one 16x16 conv with stride 8 (DESIGN.md section 1).
     patch_size: int = field(default=16, init=False)
     patch_stride: int = field(default=8, init=False)
@@ -114,6 +121,8 @@ class MATrackConfig:
                 "NTC update band must satisfy 0 <= update_low < update_high <= 1, "
                 f"got [{self.update_low}, {self.update_high}]"
             )
+        if self.stem not in STEMS:
+            raise ConfigError(f"stem must be one of {STEMS}, got {self.stem!r}")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
             raise ConfigError(f"mean/std must be 3 values with std > 0, got {self.mean}, {self.std}")
 
@@ -168,9 +177,15 @@ CONFIGS: dict[str, MATrackConfig] = {
     "small": MATrackConfig("small", embed_dim=384, num_heads=6, mhb_heads=6),
     "tiny": MATrackConfig("tiny", embed_dim=192, num_heads=3, mhb_heads=3),
     # Ours (not in the paper): search 128 / templates 64 -> 163 tokens, 4 narrow blocks and a narrow
-    # head, about 1 GFLOP per frame, for real-time tracking on a 2-core CPU (DESIGN.md section 5).
+    # head, about 1 GFLOP per frame, for real-time tracking on a 2-core CPU (DESIGN.md section 5),
+    # on an ImageNet MobileNetV2 stem (a ViT trained from scratch on 2 cores did not track real video).
     "edge": MATrackConfig(
         "edge", search_size=128, template_size=64, embed_dim=192, depth=4, num_heads=3,
+        mhb_heads=3, aktg_hidden=32, head_channels=(96, 64, 32, 16), ntc_dim=96, stem="mobilenet_v2",
+    ),
+    # The same with the paper's patch embedding, trained from scratch (the first shipped model).
+    "edge_patch": MATrackConfig(
+        "edge_patch", search_size=128, template_size=64, embed_dim=192, depth=4, num_heads=3,
         mhb_heads=3, aktg_hidden=32, head_channels=(96, 64, 32, 16), ntc_dim=96,
     ),
 }

@@ -43,3 +43,7 @@ class ConfigError(MATrackError, ValueError):
 
 class DatasetError(MATrackError, ValueError):
     """A dataset folder that does not match the expected layout."""
+
+
+class WeightsError(MATrackError, OSError):
+    """A pretrained weights file that is missing, unreadable or not the expected one (sha256)."""

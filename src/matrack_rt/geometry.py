@@ -96,3 +96,9 @@ def clip_box(box, width: int, height: int, margin: float) -> np.ndarray:
     x2 = min(max(x + w, x1 + m), float(width))
     y2 = min(max(y + h, y1 + m), float(height))
     return np.array([x1, y1, x2 - x1, y2 - y1])
+
+
+def rect_from_box(box) -> tuple[int, int, int, int]:
+    """A float (x, y, w, h) as OpenCV's integer Rect: each value rounded (cvRound), so it goes into
+    ``cv2.rectangle(image, rect, colour)`` as OpenCV's trackers' results do."""
+    return tuple(int(round(float(v))) for v in box)  # type: ignore[return-value]

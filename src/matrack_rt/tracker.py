@@ -26,7 +26,7 @@ from .errors import (
     BoxTypeError, ConfigError, FrameTypeError, InvalidBoxError, InvalidFrameError, ModelFileError,
     NotInitializedError,
 )
-from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window
+from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, rect_from_box
 from .session import ModelMetadata, OnnxModel
 
 DEFAULT_MODEL_FILE = "matrack_edge.onnx"
@@ -240,10 +240,14 @@ class Tracker:
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
         return self._last
 
-    def update(self, frame: np.ndarray) -> tuple[bool, tuple[float, float, float, float]]:
-        """OpenCV's tracker verb: ``ok, (x, y, w, h) = tracker.update(frame)``."""
+    def update(self, frame: np.ndarray) -> tuple[bool, tuple[int, int, int, int]]:
+        """OpenCV's tracker verb: ``ok, (x, y, w, h) = tracker.update(frame)``.
+
+        As OpenCV's trackers, the box is an integer ``Rect`` (each value rounded), so it goes
+        straight into ``cv2.rectangle(image, box, colour)``; ``track()`` keeps the float box.
+        """
         r = self.track(frame)
-        return r.ok, r.box
+        return r.ok, rect_from_box(r.box)
 
     def getTrackingScore(self) -> float:  # noqa: N802 - OpenCV's spelling, for drop-in use
         """The last frame's score (as ``cv2.TrackerVit.getTrackingScore``)."""

@@ -18,7 +18,7 @@ TINY_MODEL = {"search_size": 64, "template_size": 32, "embed_dim": 32, "depth": 
 
 
 def tiny_config(out, **over):
-    d = {"name": "smoke", "model": "edge", "model_overrides": TINY_MODEL, "out_dir": str(out), "steps": 25,
+    d = {"name": "smoke", "model": "edge_patch", "model_overrides": TINY_MODEL, "out_dir": str(out), "steps": 25,
          "batch_size": 8, "lr": 1e-3, "num_workers": 0, "log_every": 1, "checkpoint_every": 10,
          "l1_weight": 5.0, "threads": 1, "sources": [{"kind": "synthetic", "weight": 1.0,
                                                       "options": {"width": 160, "height": 120}}],
@@ -133,3 +133,31 @@ def test_compact_checkpoint_resumes_in_a_new_folder(tmp_path):
     cfg2 = tiny_config(tmp_path / "b", steps=12, ntc={"steps": 0}, resume_from=str(small))
     train(cfg2)
     assert [r["step"] for r in read_log(tmp_path / "b")] == [11, 12]
+
+
+def test_stem_weights_need_a_pretrained_stem(tmp_path):
+    with pytest.raises(ConfigError, match="patch stem"):
+        tiny_config(tmp_path, stem_weights="weights/mobilenet_v2-b0353104.pth")
+
+
+def test_training_refuses_a_stem_weights_file_that_does_not_match(tmp_path):
+    from matrack_rt.errors import WeightsError
+
+    bad = tmp_path / "mobilenet_v2-b0353104.pth"
+    torch.save({"features.0.0.weight": torch.zeros(32, 3, 3, 3)}, bad)
+    cfg = tiny_config(tmp_path / "run", model="edge", stem_weights=str(bad))
+    with pytest.raises(WeightsError, match="sha256"):
+        train(cfg)
+    assert not (tmp_path / "run" / "last.pt").exists()  # nothing trained on a wrong stem
+
+
+def test_time_budget_stops_with_a_checkpoint_and_the_next_run_resumes(tmp_path):
+    cfg = tiny_config(tmp_path, model="edge", steps=10_000, ntc={"steps": 0}, time_budget_minutes=0.05)
+    path = train(cfg)  # 3 s of budget: stops long before 10,000 steps
+    ck = read_checkpoint(path)
+    assert path.name == "last.pt" and ck["stage"] == 1 and 0 < ck["step"] < 10_000
+    first = ck["step"]
+    train(cfg)
+    assert read_checkpoint(tmp_path / "last.pt")["step"] > first
+    steps = [r["step"] for r in read_log(tmp_path) if r["stage"] == 1]
+    assert steps == sorted(steps) and steps[-1] > first

@@ -16,6 +16,7 @@ from ..graph_io import (
     FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
     ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
 )
+from ..weights import WEIGHTS
 from .matrack import ConfidenceView, MATrack, PredictView
 
 DEFAULT_OPSET = 17  # portable: opset 23+ emits the Attention op unknown to older runtimes / TensorRT
@@ -58,7 +59,16 @@ def metadata_for(model: MATrack, role: str, mid: str, precision: str = "fp32") -
         "matrack_rt.update_high": repr(float(c.update_high)),
         "matrack_rt.exporter_version": f"matrack-rt {__version__}, torch {torch.__version__}",
         "matrack_rt.precision": precision,
+        "matrack_rt.stem": stem_description(c.stem),
     }
+
+
+def stem_description(stem: str) -> str:
+    """What the graph's stem is, in words (the model card and ``matrack-rt info`` show it)."""
+    if stem == "patch":
+        return "patch: O-ViT overlapped patch conv (16x16, stride 8)"
+    spec = WEIGHTS[stem]
+    return f"{stem}: {spec.description}, stride-8 stage + 2x2 conv; init from {spec.filename} (sha256 {spec.sha256[:16]})"
 
 
 def set_metadata(proto: onnx.ModelProto, meta: dict[str, str]) -> None:

@@ -15,21 +15,7 @@ from .layers import (
     OViTBlock,
     trunc_normal_init,
 )
-
-
-class OverlappedPatchEmbed(nn.Module):
-    """One Conv2d(3, C, 16, stride 8): even grid cells are the ordinary 16x16 patches, odd cells
-    the O-patches shifted by 8 px (OTETrack). 256 px -> 31x31 -> 16x16 + 15x15."""
-
-    def __init__(self, dim: int, patch: int, stride: int) -> None:
-        super().__init__()
-        self.proj = nn.Conv2d(3, dim, patch, stride)
-
-    def forward(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        f = self.proj(img)
-        ordinary = f[:, :, 0::2, 0::2].flatten(2).transpose(1, 2)
-        overlapped = f[:, :, 1::2, 1::2].flatten(2).transpose(1, 2)
-        return ordinary, overlapped
+from .stem import OverlappedPatchEmbed, build_stem  # noqa: F401  (OverlappedPatchEmbed: public name)
 
 
 class MATrack(nn.Module):
@@ -44,7 +30,7 @@ class MATrack(nn.Module):
         super().__init__()
         self.config = config
         c, lay = config.embed_dim, config.layout
-        self.patch_embed = OverlappedPatchEmbed(c, config.patch_size, config.patch_stride)
+        self.patch_embed = build_stem(config.stem, c, config.patch_size, config.patch_stride)
         # Separate learnable positional tables per group; static and dynamic templates share the
         # template tables (as OSTrack shares one template table).
         self.pos_search = nn.Parameter(torch.zeros(1, lay.search, c))

@@ -138,11 +138,124 @@ class CocoSource:
         return [((apply_low_light(img, night, rng) if night else img), box.copy(), True) for _ in range(3)]
 
 
+def _read_image_list(folder: Path, pattern: str, what: str) -> list[Path]:
+    files = sorted(folder.glob(pattern))
+    if not files:
+        raise DatasetError(f"{folder} holds no {pattern} {what} (prepare it with `matrack-rt fetch-data`)")
+    return files
+
+
+def paste_rgba(frame: np.ndarray, rgba: np.ndarray, x: int, y: int) -> np.ndarray | None:
+    """Alpha-blend ``rgba`` into ``frame`` (in place) with its top-left at (x, y), clipped to the
+    frame; returns the pasted object's box (x, y, w, h) from its alpha, or None if nothing landed."""
+    h, w = frame.shape[:2]
+    sh, sw = rgba.shape[:2]
+    x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + sw, w), min(y + sh, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    patch = rgba[y0 - y: y1 - y, x0 - x: x1 - x]
+    a = patch[..., 3:4].astype(np.float32) / 255.0
+    roi = frame[y0:y1, x0:x1]
+    roi[:] = (patch[..., :3] * a + roi * (1 - a)).astype(np.uint8)
+    ys, xs = np.nonzero(patch[..., 3] > 127)
+    if xs.size == 0:
+        return None
+    return np.array([x0 + xs.min(), y0 + ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1], np.float64)
+
+
+class StampSource:
+    """Real object cut-outs (``ROOT/stamps/*.png``, with alpha) moving over real photos and video
+    frames (``ROOT/backgrounds/*.jpg``): exact boxes for real appearance. Between the three views the
+    object moves, changes scale, turns a little and changes brightness; the camera pans; look-alike
+    distractors (the same or another cut-out) appear with ``distractor_probability``; the whole frame
+    goes through the low-light model with ``night_probability``."""
+
+    def __init__(self, root: str | Path, night_probability: float = 0.5, distractor_probability: float = 0.3,
+                 min_side: float = 10.0, max_side: float = 110.0, width: int = 480, height: int = 360) -> None:
+        root = Path(root)
+        if not root.is_dir():
+            raise DatasetError(f"stamp source root {root} is not a folder")
+        self.stamps = _read_image_list(root / "stamps", "*.png", "cut-outs")
+        self.backgrounds = _read_image_list(root / "backgrounds", "*.jpg", "backgrounds")
+        self.night_probability, self.distractor_probability = night_probability, distractor_probability
+        self.min_side, self.max_side, self.size = min_side, max_side, (width, height)
+
+    def _stamp(self, i: int) -> np.ndarray:
+        img = cv2.imread(str(self.stamps[i]), cv2.IMREAD_UNCHANGED)
+        if img is None or img.ndim != 3 or img.shape[2] != 4:
+            raise DatasetError(f"{self.stamps[i]} is not an RGBA image")
+        return img
+
+    @staticmethod
+    def _transform(rgba: np.ndarray, side: float, angle: float, gain: float, flip: bool) -> np.ndarray:
+        scale = side / np.sqrt(rgba.shape[0] * rgba.shape[1])
+        out = cv2.resize(rgba, None, fx=scale, fy=scale,
+                         interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+        if flip:
+            out = out[:, ::-1]
+        if angle:
+            h, w = out.shape[:2]
+            m = cv2.getRotationMatrix2D((w / 2, h / 2), angle, 1.0)
+            cos, sin = abs(m[0, 0]), abs(m[0, 1])
+            nw, nh = int(h * sin + w * cos) + 1, int(h * cos + w * sin) + 1
+            m[:, 2] += (nw - w) / 2, (nh - h) / 2
+            out = cv2.warpAffine(out, m, (nw, nh), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0, 0))
+        out = np.ascontiguousarray(out).copy()
+        out[..., :3] = np.clip(out[..., :3] * gain, 0, 255).astype(np.uint8)
+        return out
+
+    def sample(self, rng: np.random.Generator) -> list[View]:
+        w, h = self.size
+        bg = cv2.imread(str(self.backgrounds[int(rng.integers(len(self.backgrounds)))]), cv2.IMREAD_COLOR)
+        if bg is None:
+            raise DatasetError("unreadable background image")
+        # A canvas a little larger than the frame, so the camera can pan between views.
+        bg = cv2.resize(bg, (int(w * 1.2), int(h * 1.2)), interpolation=cv2.INTER_AREA)
+        target = self._stamp(int(rng.integers(len(self.stamps))))
+        side = float(np.exp(rng.uniform(np.log(self.min_side), np.log(self.max_side))))
+        pos = np.array([rng.uniform(0.1, 0.9) * w, rng.uniform(0.1, 0.9) * h])
+        velocity = rng.normal(0, 0.5 * side, 2)
+        distractors = []
+        if rng.random() < self.distractor_probability:
+            for _ in range(int(rng.integers(1, 3))):
+                same = rng.random() < 0.5
+                img = target if same else self._stamp(int(rng.integers(len(self.stamps))))
+                distractors.append((img, side * float(np.exp(rng.normal(0, 0.2))),
+                                    np.array([rng.uniform(0, w), rng.uniform(0, h)])))
+        night = sample_low_light(rng) if rng.random() < self.night_probability else None
+        flip = bool(rng.random() < 0.5)
+        pan = np.array([rng.uniform(0, 0.2 * w), rng.uniform(0, 0.2 * h)])
+        views: list[View] = []
+        for k in range(3):
+            if k:
+                pos = pos + velocity * float(rng.uniform(0.5, 3.0)) + rng.normal(0, 0.1 * side, 2)
+                side *= float(np.exp(rng.normal(0, 0.08)))
+                pan = np.clip(pan + rng.normal(0, 4.0, 2), 0, [0.2 * w, 0.2 * h])
+            px, py = int(pan[0]), int(pan[1])
+            frame = np.ascontiguousarray(bg[py: py + h, px: px + w]).copy()
+            for img, dside, dpos in distractors:
+                d = self._transform(img, dside, float(rng.normal(0, 8)), float(rng.uniform(0.7, 1.3)), rng.random() < 0.5)
+                paste_rgba(frame, d, int(dpos[0] - d.shape[1] / 2), int(dpos[1] - d.shape[0] / 2))
+            t = self._transform(target, side, float(rng.normal(0, 6)), float(rng.uniform(0.8, 1.2)), flip)
+            ys, xs = np.nonzero(t[..., 3] > 127)
+            full_area = (np.ptp(xs) + 1) * (np.ptp(ys) + 1) if xs.size else 1
+            box = paste_rgba(frame, t, int(pos[0] - t.shape[1] / 2), int(pos[1] - t.shape[0] / 2))
+            visible = box is not None and box[2] * box[3] >= 0.5 * full_area  # at least half in view
+            if night:
+                frame = apply_low_light(frame, night, rng)
+            views.append((frame, box if box is not None else np.full(4, np.nan), bool(visible)))
+        return views
+
+
 def build_source(kind: str, root: str | None = None, **options) -> Source:
     if kind == "synthetic":
         return SyntheticSource(**options)
     if kind == "still":
         return StillImageSource(**options)
+    if kind == "stamps":
+        if not root:
+            raise DatasetError("source 'stamps' needs a root (a folder made by `matrack-rt fetch-data`)")
+        return StampSource(root, **options)
     if kind == "coco":
         if not root:
             raise DatasetError("source 'coco' needs a root")
@@ -152,6 +265,6 @@ def build_source(kind: str, root: str | None = None, **options) -> Source:
             raise DatasetError(f"source {kind!r} needs a root")
         return SequenceSource(list(load_dataset(kind, root)), **options)
     raise DatasetError(
-        f"unknown source kind {kind!r}; expected synthetic, still, coco, got10k, lasot, trackingnet, "
+        f"unknown source kind {kind!r}; expected synthetic, still, stamps, coco, got10k, lasot, trackingnet, "
         "otb, uavdark135, nat2021, nat2021l, darktrack2021 or vot"
     )

@@ -78,6 +78,13 @@ class TrainConfig:
     l1_weight: float = 0.0
     init_from: str = ""  # a timm/MAE/OSTrack/OTETrack ViT checkpoint
     resume_from: str = ""  # a (compact) checkpoint to continue from when out_dir holds no last.pt
+    # ImageNet weights for a pretrained stem (config.stem != "patch"), sha256-checked; loaded only
+    # when the run starts fresh (a resumed run has them in its checkpoint already).
+    stem_weights: str = ""
+    stem_lr_scale: float = 0.1  # the pretrained stem learns at lr * this (OSTrack: backbone x0.1)
+    # Wall-clock budget of this invocation in minutes (0: none): when it is spent the run writes
+    # last.pt and stops cleanly; the next invocation resumes from there.
+    time_budget_minutes: float = 0.0
     sources: tuple[SourceConfig, ...] = (SourceConfig("synthetic", 3.0), SourceConfig("still", 1.0))
     jitter: JitterConfig = JitterConfig()
     ntc: NTCStageConfig = NTCStageConfig()
@@ -87,7 +94,12 @@ class TrainConfig:
             raise ConfigError(f"steps >= 0, batch_size >= 1 and lr > 0 required, got {self.steps}, {self.batch_size}, {self.lr}")
         if not self.sources:
             raise ConfigError("at least one [[sources]] entry is required")
-        get_config(self.model)
+        if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
+            raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
+                              f"{self.stem_lr_scale}, {self.time_budget_minutes}")
+        mcfg = get_config(self.model).replace(**self.model_overrides)
+        if self.stem_weights and mcfg.stem == "patch":
+            raise ConfigError(f"stem_weights is set but model {self.model!r} has the patch stem (no pretrained CNN)")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
@@ -191,6 +203,14 @@ def stage1_loss(out: dict, batch: dict, cfg: TrainConfig, world: int = 1) -> tup
     return loss, {"ce": ce.item(), "siou": siou.item(), "l1": l1.item(), "iou": iou.item()}
 
 
+def _out_of_time(deadline: float, world: int) -> bool:
+    """True once the wall-clock budget is spent (rank 0 decides, so all ranks stop together)."""
+    flag = torch.tensor(float(time.time() >= deadline))
+    if world > 1:
+        dist.broadcast(flag, 0)
+    return bool(flag.item())
+
+
 def _log(path: Path, record: dict) -> None:
     with open(path, "a") as fh:
         fh.write(json.dumps(record) + "\n")
@@ -212,6 +232,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
     mcfg = get_config(cfg.model).replace(**cfg.model_overrides) if cfg.model_overrides else get_config(cfg.model)
     torch.manual_seed(cfg.seed)
     model = MATrack(mcfg)
+    deadline = time.time() + cfg.time_budget_minutes * 60 if cfg.time_budget_minutes else math.inf
     if cfg.init_from:
         report = load_pretrained_vit(model, torch.load(cfg.init_from, map_location="cpu", weights_only=True))
         if rank == 0:
@@ -225,6 +246,10 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         stage, step, opt_state = ckpt.get("stage", 1), ckpt.get("step", 0), ckpt.get("optimizer")
         if rank == 0:
             print(f"resuming {source}: stage {stage}, step {step}")
+    elif cfg.stem_weights:
+        n = model.patch_embed.load_imagenet(cfg.stem_weights)
+        if rank == 0:
+            print(f"stem: {n} tensors from {cfg.stem_weights}")
     (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     log_path = out / "log.jsonl"
     budget = max_steps if max_steps is not None else math.inf
@@ -244,7 +269,12 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         for p in model.ntc.parameters():
             p.requires_grad_(False)
         params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        stem_body = getattr(model.patch_embed, "body", None)
+        stem_ids = {id(p) for p in stem_body.parameters()} if stem_body is not None else set()
+        groups = [{"params": [p for p in params if id(p) not in stem_ids], "lr_scale": 1.0}]
+        if stem_ids:
+            groups.append({"params": [p for p in params if id(p) in stem_ids], "lr_scale": cfg.stem_lr_scale})
+        opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
         if opt_state:
             opt.load_state_dict(opt_state)
         net = PredictView(model)  # what DDP wraps: prediction with logits
@@ -253,10 +283,10 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
         t0, done0 = time.time(), done
-        while step < cfg.steps and done < budget:
+        while step < cfg.steps and done < budget and not _out_of_time(deadline, world):
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             batch = next(batches)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and not torch.cuda.is_available()):
                 pred = net(batch["template_static"], batch["template_dynamic"], batch["search"])
@@ -274,6 +304,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
         if step < cfg.steps:
+            save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
             return out / "last.pt", model
         stage, step, opt_state = 2, 0, None
         for p in model.ntc.parameters():
@@ -298,7 +329,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         jit = dataclasses.replace(cfg.jitter, negative_probability=nc.negative_probability)
         batches = _loader(cfg, mcfg, jit, nc.batch_size, rank, world, step, cfg.seed + 7919)
         t0, done0 = time.time(), done
-        while step < nc.steps and done < budget:
+        while step < nc.steps and done < budget and not _out_of_time(deadline, world):
             batch = next(batches)
             with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16,
                                                  enabled=cfg.bf16 and not torch.cuda.is_available()):
@@ -321,6 +352,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             if step % cfg.checkpoint_every == 0 or step == nc.steps:
                 save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
         if step < nc.steps:
+            save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
             return out / "last.pt", model
     model.eval()
     save("final.pt", train_config=json.dumps(cfg.to_dict(), default=str))

@@ -1,0 +1,152 @@
+"""Real-appearance training data: cut-outs pasted with exact boxes, the stamp source, and the
+Debian-package preparation (on tiny packages made here, so no network is needed)."""
+
+import shutil
+import subprocess
+
+import cv2
+import numpy as np
+import pytest
+
+from matrack_rt.errors import DatasetError
+from matrack_rt.train.prepare import is_photographic_cutout, prepare_extra_data, trim_to_alpha
+from matrack_rt.train.sources import StampSource, build_source, paste_rgba
+
+
+def blob(h, w, fill=(40, 160, 220), margin=3, seed=0):
+    """An RGBA cut-out: a textured rectangle with a transparent border of ``margin`` px."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 4), np.uint8)
+    img[..., :3] = np.clip(np.array(fill) + rng.normal(0, 40, (h, w, 3)), 0, 255)
+    img[margin:h - margin, margin:w - margin, 3] = 255
+    return img
+
+
+@pytest.mark.parametrize("x, y, expected", [
+    (10, 20, [13, 23, 14, 10]),          # inside: the alpha box, not the image box
+    (-5, 0, [0, 3, 12, 10]),             # clipped on the left (5 px of 3..17 fall outside)
+    (90, 40, [93, 43, 7, 7]),            # clipped right and bottom (frame 100 x 50)
+    (200, 10, None),                     # nowhere in the frame
+])
+def test_paste_rgba_returns_the_visible_alpha_box(x, y, expected):
+    frame = np.zeros((50, 100, 3), np.uint8)
+    box = paste_rgba(frame, blob(16, 20), x, y)
+    if expected is None:
+        assert box is None and not frame.any()
+    else:
+        np.testing.assert_array_equal(box, expected)
+        bx, by, bw, bh = box.astype(int)
+        assert frame[by:by + bh, bx:bx + bw].any()
+        assert not frame[:, :max(bx - 1, 0)].any()  # nothing pasted left of the box
+
+
+@pytest.mark.parametrize("img, expected", [
+    (blob(100, 80), True),
+    (blob(40, 40), False),                                      # too small
+    (np.dstack([blob(100, 80)[..., :3], np.full((100, 80), 255, np.uint8)]), False),  # no transparency
+    (np.dstack([np.full((100, 80, 3), 90, np.uint8), blob(100, 80)[..., 3]]), False),  # flat colour
+    (blob(100, 80)[..., :3], False),                            # no alpha channel
+])
+def test_photographic_cutout_filter(img, expected):
+    assert is_photographic_cutout(img) is expected
+
+
+def test_trim_to_alpha_removes_the_border_and_caps_the_side():
+    out = trim_to_alpha(blob(300, 150, margin=10), max_side=100)
+    assert max(out.shape[:2]) == 100 and out[..., 3].min() == 255
+
+
+@pytest.fixture
+def stamp_root(tmp_path):
+    (tmp_path / "stamps").mkdir()
+    (tmp_path / "backgrounds").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "stamps" / f"{i:04d}.png"), blob(60 + 10 * i, 50, seed=i))
+        bg = np.random.default_rng(i).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+        cv2.imwrite(str(tmp_path / "backgrounds" / f"{i:05d}.jpg"), bg)
+    return tmp_path
+
+
+def test_stamp_source_views_have_boxes_inside_the_frame_and_are_reproducible(stamp_root):
+    src = build_source("stamps", str(stamp_root), night_probability=0.5)
+    seen_visible = 0
+    for seed in range(20):
+        views = src.sample(np.random.default_rng(seed))
+        again = src.sample(np.random.default_rng(seed))
+        assert len(views) == 3
+        for (frame, box, visible), (frame2, box2, _) in zip(views, again):
+            assert frame.shape == (360, 480, 3) and frame.dtype == np.uint8
+            np.testing.assert_array_equal(frame, frame2)
+            if visible:
+                seen_visible += 1
+                assert box[0] >= 0 and box[1] >= 0 and box[0] + box[2] <= 480 and box[1] + box[3] <= 360
+                assert 4 <= np.sqrt(box[2] * box[3]) <= 200
+            else:
+                assert box is not None
+            np.testing.assert_array_equal(np.nan_to_num(box), np.nan_to_num(box2))
+    assert seen_visible >= 40  # most views show the target
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: None, "not a folder"),
+    (lambda p: (p.mkdir(), (p / "stamps").mkdir()), "cut-outs"),
+])
+def test_stamp_source_bad_root(tmp_path, make, message):
+    root = tmp_path / "root"
+    make(root)
+    with pytest.raises(DatasetError, match=message):
+        StampSource(root)
+
+
+def build_deb(tmp_path, package, files):
+    """A minimal .deb holding ``files`` ({path: bytes}) made with dpkg-deb."""
+    root = tmp_path / f"{package}-src"
+    (root / "DEBIAN").mkdir(parents=True)
+    (root / "DEBIAN" / "control").write_text(
+        f"Package: {package}\nVersion: 1.0\nArchitecture: all\nMaintainer: t <t@t>\nDescription: t\n")
+    for rel, data in files.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_bytes(data)
+    debs = tmp_path / "debs"
+    debs.mkdir(exist_ok=True)
+    subprocess.run(["dpkg-deb", "-b", str(root), str(debs / f"{package}_1.0_all.deb")], check=True,
+                   capture_output=True)
+    return debs
+
+
+def png(img):
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+@pytest.mark.skipif(shutil.which("dpkg-deb") is None, reason="needs dpkg-deb")
+def test_prepare_extra_data_from_packages(tmp_path):
+    stamps = "usr/share/tuxpaint/stamps/animals"
+    data = "usr/share/doc/opencv-doc/examples/data"
+    photo = np.random.default_rng(0).integers(0, 255, (240, 300, 3), dtype=np.uint8)
+    build_deb(tmp_path, "tuxpaint-stamps-default", {
+        f"{stamps}/cat.png": png(blob(120, 90)), f"{stamps}/dog.png": png(blob(100, 100, seed=2)),
+        f"{stamps}/flat.png": png(np.dstack([np.full((100, 80, 3), 90, np.uint8), blob(100, 80)[..., 3]])),
+    })
+    debs = build_deb(tmp_path, "opencv-doc", {f"{data}/photo.jpg": cv2.imencode(".jpg", photo)[1].tobytes(),
+                                              f"{data}/tiny.png": png(photo[:50, :50])})
+    out = tmp_path / "extra"
+    counts = prepare_extra_data(out, debs=debs)
+    assert counts == {"stamps": 2, "backgrounds": 1}
+    assert sorted(p.name for p in (out / "stamps").iterdir()) == ["0000.png", "0001.png"]
+    manifest = (out / "MANIFEST.tsv").read_text().splitlines()
+    assert len(manifest) == 4 and "GPL-2.0" in manifest[1]
+    assert len(list(tmp_path.glob("extra.part-*"))) == 0
+    with pytest.raises(DatasetError, match="not empty"):  # never overwrites prepared data
+        prepare_extra_data(out, debs=debs)
+    assert (out / "stamps" / "0000.png").is_file()
+
+
+@pytest.mark.skipif(shutil.which("dpkg-deb") is None, reason="needs dpkg-deb")
+def test_prepare_failure_leaves_no_output(tmp_path):
+    build_deb(tmp_path, "tuxpaint-stamps-default", {"usr/share/tuxpaint/stamps/a/flat.png": png(blob(30, 30))})
+    debs = build_deb(tmp_path, "opencv-doc", {"usr/share/doc/opencv-doc/examples/data/x.jpg": b"junk"})
+    with pytest.raises(DatasetError, match="no photographic cut-outs"):
+        prepare_extra_data(tmp_path / "extra", debs=debs)
+    assert not (tmp_path / "extra").exists() and not list(tmp_path.glob("extra.part-*"))
+    with pytest.raises(DatasetError, match=r"no tuxpaint-stamps-default_\*\.deb in .*nothing"):
+        prepare_extra_data(tmp_path / "extra2", debs=tmp_path / "nothing")
