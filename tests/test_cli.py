@@ -32,7 +32,7 @@ def test_track_image_folder_writes_one_box_per_frame_and_a_video(clip_folder, mi
     assert len(lines) == 12 and all(len(line.split(",")) == 4 for line in lines)
     cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 12
-    assert "tracked 12 frames" in capsys.readouterr().out
+    assert "tracked 11 of 12 frames" in capsys.readouterr().out
 
 
 def test_track_video_file(clip_folder, micro_export, tmp_path):

@@ -162,9 +162,22 @@ def test_default_band_updates_on_high_confidence_and_template_changes(rng):
     np.testing.assert_array_equal(t._state.template_static, before)  # the static one never changes
 
 
+def test_template_updates_off_never_runs_the_ntc(rng):
+    f = frame(rng)
+    backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.95)] * 25)
+    t = Tracker(backend, min_update_interval=1, template_updates=False)
+    t.init(f, (60, 40, 20, 20))
+    before = t._state.template_dynamic.copy()
+    results = [t.track(f) for _ in range(25)]
+    assert not any(r.template_updated for r in results) and backend.ntc_calls == 0
+    assert all(np.isnan(r.confidence) for r in results)
+    np.testing.assert_array_equal(before, t._state.template_dynamic)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
+        ({"template_updates": 1}, "template_updates"),
         ({"update_band": (0.8, 0.3)}, "update_band"),
         ({"update_band": (0.3,)}, "update_band"),
         ({"min_update_interval": 0}, "min_update_interval"),

@@ -25,131 +25,59 @@ def _parse_box(text: str) -> tuple[float, float, float, float]:
         raise argparse.ArgumentTypeError(f"--box values must be numbers, got {text!r}") from exc
 
 
-class FrameSource:
-    """Frames from a video file, an image folder (sorted by name) or a camera index."""
-
-    def __init__(self, source: str) -> None:
-        self.folder: list[Path] | None = None
-        self.cap = None
-        path = Path(source)
-        if source.isdigit() and not path.exists():
-            self.cap = cv2.VideoCapture(int(source))
-            if not self.cap.isOpened():
-                raise MATrackErrorCLI(f"cannot open camera {source}")
-        elif path.is_dir():
-            self.folder = sorted(p for p in path.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".bmp"))
-            if not self.folder:
-                raise MATrackErrorCLI(f"{path} holds no .jpg/.png/.bmp images")
-        elif path.is_file():
-            self.cap = cv2.VideoCapture(str(path))
-            if not self.cap.isOpened():
-                raise MATrackErrorCLI(f"cannot open video {path}")
-        else:
-            raise MATrackErrorCLI(f"source {source!r} is neither a video file, an image folder nor a camera index")
-
-    def __len__(self) -> int:
-        if self.folder is not None:
-            return len(self.folder)
-        n = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT)) if self.cap is not None else 0
-        return max(n, 0)
-
-    @property
-    def fps(self) -> float:
-        if self.cap is not None:
-            v = self.cap.get(cv2.CAP_PROP_FPS)
-            if v and v > 0:
-                return float(v)
-        return 30.0
-
-    def __iter__(self):
-        if self.folder is not None:
-            for p in self.folder:
-                frame = cv2.imread(str(p), cv2.IMREAD_COLOR)
-                if frame is None:
-                    raise MATrackErrorCLI(f"cannot read image {p}")
-                yield frame
-        else:
-            while True:
-                ok, frame = self.cap.read()
-                if not ok:
-                    break
-                yield frame
-            self.cap.release()
-
-
 class MATrackErrorCLI(MATrackError, OSError):
     """A source or output the command line cannot use."""
 
 
-def draw(frame: np.ndarray, box, ok: bool, text: str) -> np.ndarray:
-    x, y, w, h = box
-    colour = (0, 255, 0) if ok else (0, 0, 255)
-    cv2.rectangle(frame, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 2)
-    cv2.putText(frame, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-    return frame
+class FrameList:
+    """Frames already in memory (the demo's clip) as a source."""
 
+    live, dropped = False, 0
 
-def track_frames(tracker, frames, box, out_txt: Path | None, video: Path | None, fps: float,
-                 total: int | None = None, progress: bool = True) -> dict:
-    """Track a frame iterator; boxes are written (and flushed) line by line, so Ctrl-C keeps them."""
-    from tqdm import tqdm
+    def __init__(self, frames, fps: float = 30.0) -> None:
+        self.frames, self.fps = frames, fps
 
-    fh = open(out_txt, "w") if out_txt else None
-    writer = None
-    n, seconds, lost, updates = 0, 0.0, 0, 0
-    boxes = []
-    bar = tqdm(total=total or None, unit="frame", disable=not progress)
-    try:
-        for i, frame in enumerate(frames):
-            t0 = time.perf_counter()
-            if i == 0:
-                tracker.init(frame, box)
-                cur, ok, text = tuple(float(v) for v in box), True, "init"
-            else:
-                r = tracker.track(frame)
-                cur, ok = r.box, r.ok
-                lost += not ok
-                updates += r.template_updated
-                text = f"score {r.score:.2f}" + (" lost" if not ok else "")
-                seconds += time.perf_counter() - t0
-                n += 1
-            boxes.append(cur)
-            if fh:
-                fh.write(",".join(f"{v:.2f}" for v in cur) + "\n")
-                fh.flush()
-            if video:
-                if writer is None:
-                    video.parent.mkdir(parents=True, exist_ok=True)
-                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                                             (frame.shape[1], frame.shape[0]))
-                writer.write(draw(frame.copy(), cur, ok, text))
-            bar.update()
-            if n:
-                bar.set_postfix(fps=f"{n / seconds:.1f}")
-    except KeyboardInterrupt:
-        print("\ninterrupted: keeping what was written", file=sys.stderr)
-    finally:
-        bar.close()
-        if fh:
-            fh.close()
-        if writer is not None:
-            writer.release()
-    return {"frames": len(boxes), "fps": n / seconds if seconds else float("nan"), "lost_frames": lost,
-            "template_updates": updates, "boxes": np.array(boxes)}
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self):
+        from .video import Frame
+
+        return (Frame(i, f) for i, f in enumerate(self.frames))
 
 
 def cmd_track(args) -> int:
+    from .track_loop import OutputError, open_boxes_file, run_track
     from .tracker import Tracker
+    from .video import SourceError, open_source
 
-    src = FrameSource(args.source)
-    tracker = Tracker(args.model, intra_op_threads=args.threads)
+    if args.box is None and not args.mavlink:
+        raise MATrackErrorCLI("--box x,y,w,h is required (optional only with --mavlink, where the ground "
+                              "station starts tracking)")
     out = Path(args.out) if args.out else None
-    summary = track_frames(tracker, iter(src), args.box, out, Path(args.video) if args.video else None,
-                           src.fps, len(src) or None, not args.quiet)
-    print(f"tracked {summary['frames']} frames at {summary['fps']:.1f} FPS (tracker only), "
-          f"{summary['lost_frames']} lost, {summary['template_updates']} template updates"
-          + (f"; boxes in {out}" if out else "") + (f"; video in {args.video}" if args.video else ""))
-    return 0
+    if out is not None:  # refuse an unwritable output before opening streams or models
+        open_boxes_file(out).close()
+    tracker = Tracker(args.model, intra_op_threads=args.threads)
+    try:
+        src = open_source(args.source, True if args.live else None, reconnect_attempts=args.reconnect)
+    except SourceError as exc:
+        raise MATrackErrorCLI(str(exc)) from exc
+    link = None
+    if args.mavlink:
+        from .mavlink import CameraTrackingLink
+
+        link = CameraTrackingLink(args.mavlink, system_id=args.mavlink_system, point_size=args.point_size,
+                                  silence_timeout_s=args.mavlink_timeout)
+    try:
+        summary = run_track(tracker, src, args.box, out, Path(args.video) if args.video else None,
+                            not args.quiet, link, args.max_frames)
+    except OutputError as exc:  # pragma: no cover - run_track turns these into exit codes
+        raise MATrackErrorCLI(str(exc)) from exc
+    finally:
+        if link is not None:
+            link.close()
+    print(summary.line() + (f"; boxes in {out}" if out else "") + (f"; video in {args.video}" if args.video else ""))
+    return int(summary.exit_code)
 
 
 def cmd_info(args) -> int:
@@ -214,18 +142,19 @@ def cmd_darken(args) -> int:
 def cmd_demo(args) -> int:
     from .eval.metrics import ope_scores
     from .synth import EVAL_SEED_BASE, SceneConfig, make_sequence
+    from .track_loop import run_track
     from .tracker import Tracker
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     # Procedural backgrounds: the demo needs only the runtime install.
     seq = make_sequence(EVAL_SEED_BASE + args.seed, args.frames, SceneConfig(backgrounds="procedural"))
-    tracker = Tracker(args.model)
-    summary = track_frames(tracker, iter(seq.frames), seq.boxes[0], out / "boxes.txt", out / "demo.mp4",
-                           30.0, len(seq.frames), not args.quiet)
-    scores = ope_scores(summary["boxes"], seq.boxes)
+    tracker = Tracker(args.model, intra_op_threads=args.threads)
+    summary = run_track(tracker, FrameList(seq.frames), seq.boxes[0], out / "boxes.txt", out / "demo.mp4",
+                        not args.quiet)
+    scores = ope_scores(np.array(summary.boxes), seq.boxes)
     print(f"demo: {len(seq.frames)} synthetic night frames ({seq.name}) -> {out / 'demo.mp4'}, {out / 'boxes.txt'}")
-    print(f"FPS {summary['fps']:.1f} (tracker only) | AUC {100 * scores['auc']:.1f} | "
+    print(f"FPS {summary.fps:.1f} (tracker only) | AUC {100 * scores['auc']:.1f} | "
           f"P {100 * scores['precision']:.1f} | P_norm {100 * scores['norm_precision']:.1f}")
     return 0
 
@@ -269,16 +198,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--seed", type=int, default=0, help="offset into the evaluation seeds")
+    p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = all cores)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("track", help="track one object in a video, an image folder or a camera")
-    p.add_argument("source", help="video file, image folder or camera index")
-    p.add_argument("--box", type=_parse_box, required=True, help="x,y,w,h of the target in the first frame")
+    p = sub.add_parser("track", help="track one object in a video, an image folder, a camera or a stream",
+                       epilog="exit codes: 0 ok, 2 bad input, 3 output not writable, 4 source stopped, "
+                              "5 damaged frames skipped, 6 MAVLink link lost, 130 interrupted")
+    p.add_argument("source", help="video file, image folder, camera index or stream URL (rtsp://, http://, udp://...)")
+    p.add_argument("--box", type=_parse_box, help="x,y,w,h of the target in the first frame")
     p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
-    p.add_argument("--out", help="write one x,y,w,h line per frame here")
+    p.add_argument("--out", help="write one x,y,w,h line per frame here (0,0,0,0 while not tracking)")
     p.add_argument("--video", help="write an annotated video here (.mp4)")
     p.add_argument("--threads", type=int, default=0, help="onnxruntime threads (0 = all cores)")
+    p.add_argument("--live", action="store_true", help="latest-frame policy for any source (default for URLs and cameras)")
+    p.add_argument("--reconnect", type=int, default=5, help="live sources: reconnect attempts before giving up")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--mavlink", help="pymavlink connection string, e.g. udpout:127.0.0.1:14550 (needs matrack-rt[mavlink])")
+    p.add_argument("--mavlink-system", type=int, default=1, help="our MAVLink system id")
+    p.add_argument("--mavlink-timeout", type=float, default=5.0, help="seconds of ground-station silence that count as a lost link")
+    p.add_argument("--point-size", type=float, default=48.0, help="box side (px) for TRACK_POINT without a radius")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_track)
 
@@ -347,12 +286,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .track_loop import ExitCode, OutputError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
+    except OutputError as exc:
+        print(f"matrack-rt {args.command}: error: {exc}", file=sys.stderr)
+        return int(ExitCode.OUTPUT_ERROR)
     except MATrackError as exc:
         print(f"matrack-rt {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return int(ExitCode.USAGE)
 
 
 if __name__ == "__main__":

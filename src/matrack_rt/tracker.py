@@ -157,6 +157,8 @@ class Tracker:
             low <= s_c <= high. Default: the model's metadata (0.5, 1.0); the paper's literal
             band is ``(0.3, 0.8)``.
         min_update_interval: frames between two template updates (>= 1).
+        template_updates: False keeps the first dynamic template for good (the NTC graph never
+            runs): the "updates off" arm of an NTC ablation.
         lost_threshold: ``ok`` is False when the score is at or below this (default: the model's
             metadata, else 0.2). While lost, the box stays where it was.
         clip_margin: px of the box kept inside the frame when clipping (OSTrack: 10).
@@ -165,7 +167,8 @@ class Tracker:
     def __init__(self, model: str | os.PathLike | Backend | None = None, *, ntc_model=None,
                  providers: list[str] | None = None, intra_op_threads: int = 0, hanning: bool = True,
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
-                 lost_threshold: float | None = None, clip_margin: float = 2.0) -> None:
+                 lost_threshold: float | None = None, clip_margin: float = 2.0,
+                 template_updates: bool = True) -> None:
         if model is None:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
@@ -186,10 +189,13 @@ class Tracker:
             lost_threshold = meta.lost_threshold if meta.lost_threshold is not None else DEFAULT_LOST_THRESHOLD
         if not isinstance(lost_threshold, (int, float)) or not 0 <= lost_threshold < 1:
             raise ConfigError(f"lost_threshold must be in [0, 1), got {lost_threshold!r}")
+        if not isinstance(template_updates, bool):
+            raise ConfigError(f"template_updates must be True or False, got {template_updates!r}")
         if not isinstance(clip_margin, (int, float)) or clip_margin < 0:
             raise ConfigError(f"clip_margin must be >= 0, got {clip_margin!r}")
         self.update_band = (float(band[0]), float(band[1]))
         self.min_update_interval = min_update_interval
+        self.template_updates = template_updates
         self.lost_threshold = float(lost_threshold)
         self.clip_margin = float(clip_margin)
         self.window = hanning_window(meta.feat_size) if hanning else None
@@ -231,7 +237,7 @@ class Tracker:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
             new_box = clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
         confidence, updated, dynamic, last_update = math.nan, False, st.template_dynamic, st.last_update
-        if ok and index - st.last_update >= self.min_update_interval:
+        if ok and self.template_updates and index - st.last_update >= self.min_update_interval:
             confidence = self.model.run_ntc(out["search_tokens"], out["dynamic_tokens"])
             low, high = self.update_band
             if low <= confidence <= high:

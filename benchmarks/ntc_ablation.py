@@ -1,0 +1,96 @@
+#!/usr/bin/env python
+"""Does the NTC earn its place? Track a dataset with template updates on (the model's band), off,
+and with the paper's literal band (0.3, 0.8), on the same frames; report AUC, how often the NTC
+ran and how often it replaced the template. Optionally sweep the lost-target threshold first.
+
+    python benchmarks/ntc_ablation.py MODEL.onnx --dataset otb --root ../shared/data/real/dev \
+        [--lost-thresholds 0,0.1,0.2] [--json out.json]
+
+The NTC graph runs every ``min_update_interval`` frames while the target is not lost; the update
+rate is updates / NTC runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from matrack_rt import OnnxModel, Tracker
+from matrack_rt.eval import dataset_scores, ope_scores
+from matrack_rt.eval.datasets import load_dataset
+
+
+def run_arm(model, seqs, frames, **options) -> dict:
+    per, updates, ntc_runs, confidences, n_frames = [], 0, 0, [], 0
+    per_seq = {}
+    for s in seqs:
+        t = Tracker(model, **options)
+        fr = frames[s.name]
+        t.init(fr[0], s.ground_truth[0])
+        boxes = [s.ground_truth[0]]
+        seq_updates = 0
+        for f in fr[1:]:
+            r = t.track(f)
+            boxes.append(r.box)
+            if not np.isnan(r.confidence):
+                ntc_runs += 1
+                confidences.append(r.confidence)
+            seq_updates += r.template_updated
+        scores = ope_scores(np.array(boxes), s.ground_truth)
+        per.append(scores)
+        updates += seq_updates
+        n_frames += len(fr) - 1
+        per_seq[s.name] = {"auc": round(100 * scores["auc"], 2), "updates": seq_updates}
+    ds = dataset_scores(per)
+    return {
+        "auc": round(100 * ds["auc"], 2), "precision": round(100 * ds["precision"], 2),
+        "updates": updates, "ntc_runs": ntc_runs, "frames": n_frames,
+        "update_rate": round(updates / ntc_runs, 3) if ntc_runs else 0.0,
+        "sequences_with_updates": sum(v["updates"] > 0 for v in per_seq.values()),
+        "confidence_mean": round(float(np.mean(confidences)), 3) if confidences else None,
+        "per_sequence": per_seq,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("model", help="graph-1 .onnx (graph 2 beside it)")
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--root", required=True)
+    ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on)")
+    ap.add_argument("--json", help="write the result here too")
+    args = ap.parse_args(argv)
+
+    seqs = load_dataset(args.dataset, args.root)
+    frames = {s.name: [cv2.imread(f) for f in s.frames] for s in seqs}
+    model = OnnxModel(args.model, providers=["CPUExecutionProvider"], intra_op_threads=1)
+    res: dict = {"model": Path(args.model).name, "dataset": args.dataset, "root": args.root,
+                 "sequences": len(seqs)}
+    options: dict = {}
+    if args.lost_thresholds:
+        sweep = {thr: run_arm(model, seqs, frames, lost_threshold=thr)["auc"]
+                 for thr in (float(v) for v in args.lost_thresholds.split(","))}
+        res["lost_threshold_sweep"] = {str(k): v for k, v in sweep.items()}
+        options["lost_threshold"] = max(sweep, key=lambda k: (sweep[k], -k))
+        res["lost_threshold"] = options["lost_threshold"]
+    res["updates_on"] = run_arm(model, seqs, frames, **options)
+    res["updates_off"] = run_arm(model, seqs, frames, template_updates=False, **options)
+    res["paper_band"] = run_arm(model, seqs, frames, update_band=(0.3, 0.8), **options)
+    for arm in ("updates_on", "updates_off", "paper_band"):
+        r = res[arm]
+        print(f"{arm:12s} AUC {r['auc']:5.1f}  updates {r['updates']:4d} / {r['ntc_runs']:4d} NTC runs "
+              f"({r['sequences_with_updates']}/{len(seqs)} sequences), mean s_c {r['confidence_mean']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    print(json.dumps({k: v for k, v in res.items() if not isinstance(v, dict)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

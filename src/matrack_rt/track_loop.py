@@ -1,0 +1,195 @@
+"""The loop behind ``matrack-rt track`` and ``demo``: frames in, boxes (and MAVLink status) out.
+
+One line ``x,y,w,h`` is written per source frame and flushed, so whatever stops the run (Ctrl-C,
+a broken stream, a full disk) leaves the rows written so far complete on disk. Frames where no
+target is being tracked (before a ground station's start command, after its stop) are written as
+``0,0,0,0`` (OTB's "not in view"); a frame that does not decode is skipped and counted, and its row
+repeats the last box.
+
+Exit codes (:class:`ExitCode`): 0 all frames tracked; 2 bad arguments or input refused at the
+start; 3 the output could not be written (stopped); 4 the source stopped for good (a stream that
+gave up reconnecting, a video whose frames stopped decoding); 5 finished, but damaged frames were
+skipped; 6 finished, but the MAVLink ground station went silent or sends failed; 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import enum
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import MATrackError
+from .video import SourceError
+
+
+class ExitCode(enum.IntEnum):
+    OK = 0
+    USAGE = 2
+    OUTPUT_ERROR = 3
+    SOURCE_ERROR = 4
+    FRAMES_SKIPPED = 5
+    LINK_ERROR = 6
+    INTERRUPTED = 130
+
+
+class OutputError(MATrackError, OSError):
+    """An output file or video that cannot be written."""
+
+
+NOT_TRACKING = (0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class TrackSummary:
+    frames: int = 0            # source frames seen (rows written)
+    tracked: int = 0           # frames the tracker ran on
+    seconds: float = 0.0       # tracker time over those frames
+    skipped: list[int] = field(default_factory=list)  # damaged frames
+    dropped: int = 0           # live frames never taken (tracker busy)
+    lost_frames: int = 0
+    template_updates: int = 0
+    inits: int = 0
+    stop_reason: str = ""
+    exit_code: ExitCode = ExitCode.OK
+    boxes: list = field(default_factory=list)
+
+    @property
+    def fps(self) -> float:
+        return self.tracked / self.seconds if self.seconds else float("nan")
+
+    def line(self) -> str:
+        parts = [f"tracked {self.tracked} of {self.frames} frames at {self.fps:.1f} FPS (tracker only)",
+                 f"{self.lost_frames} lost", f"{self.template_updates} template updates"]
+        if self.skipped:
+            parts.append(f"{len(self.skipped)} damaged frames skipped (first: {self.skipped[0]})")
+        if self.dropped:
+            parts.append(f"{self.dropped} live frames dropped (tracker slower than the stream)")
+        return ", ".join(parts)
+
+
+def draw(frame: np.ndarray, box, ok: bool, text: str) -> np.ndarray:
+    x, y, w, h = box
+    colour = (0, 255, 0) if ok else (0, 0, 255)
+    if w > 0 and h > 0:
+        cv2.rectangle(frame, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 2)
+    cv2.putText(frame, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    return frame
+
+
+def open_boxes_file(path: Path | None):
+    if path is None:
+        return None
+    try:
+        return open(path, "w")
+    except OSError as exc:
+        raise OutputError(f"cannot write boxes file {path}: {exc.strerror or exc}") from exc
+
+
+def run_track(tracker, source, box=None, out_txt: Path | None = None, video: Path | None = None,
+              progress: bool = True, link=None, max_frames: int | None = None) -> TrackSummary:
+    """Track ``source`` (an iterable of :class:`matrack_rt.video.Frame`). With ``box`` tracking
+    starts on the first good frame; with a MAVLink ``link`` it starts when the ground station says.
+    Errors of the output or the source end the run with the matching exit code, never a traceback."""
+    from tqdm import tqdm
+
+    fh = open_boxes_file(out_txt)
+    s = TrackSummary()
+    writer = None
+    tracking, mode, cur, pending_box, frame_size = False, 0, NOT_TRACKING, box, None
+    ok = True
+    bar = tqdm(total=len(source) or None, unit="frame", disable=not progress)
+    try:
+        for item in source:
+            if max_frames is not None and s.frames >= max_frames:
+                break
+            img = item.image
+            if img is not None:
+                frame_size = (img.shape[1], img.shape[0])
+            state = "idle"
+            if link is not None and frame_size is not None:
+                link.heartbeat()
+                for cmd in link.poll(frame_size):
+                    if cmd.action == "start":
+                        pending_box, mode = cmd.box, cmd.mode
+                    elif cmd.action == "stop":
+                        tracking, pending_box, cur = False, None, NOT_TRACKING
+            text = ""
+            if img is None:
+                s.skipped.append(item.index)
+                state = "error" if tracking else "idle"
+                text = item.problem
+            elif pending_box is not None:
+                t0 = time.perf_counter()
+                tracker.init(img, pending_box)
+                s.seconds += time.perf_counter() - t0
+                cur, ok, tracking, pending_box = tuple(float(v) for v in tracker.last_result.box), True, True, None
+                s.inits += 1
+                state, text = "active", "init"
+            elif tracking:
+                t0 = time.perf_counter()
+                r = tracker.track(img)
+                s.seconds += time.perf_counter() - t0
+                s.tracked += 1
+                cur, ok = r.box, r.ok
+                s.lost_frames += not ok
+                s.template_updates += r.template_updated
+                state = "active" if ok else "idle"
+                text = f"score {r.score:.2f}" + (" lost" if not ok else "")
+            if link is not None and frame_size is not None:
+                link.status(state, cur if tracking else None, mode, frame_size)
+            row = cur if tracking else NOT_TRACKING
+            s.boxes.append(row)
+            s.frames += 1
+            if fh:
+                try:
+                    fh.write(",".join(f"{v:.2f}" for v in row) + "\n")
+                    fh.flush()
+                except OSError as exc:
+                    raise OutputError(f"writing {out_txt} failed after {s.frames - 1} rows: "
+                                      f"{exc.strerror or exc}") from exc
+            if video and img is not None:
+                if writer is None:
+                    try:
+                        video.parent.mkdir(parents=True, exist_ok=True)
+                    except OSError as exc:
+                        raise OutputError(f"cannot create {video.parent}: {exc.strerror or exc}") from exc
+                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), source.fps,
+                                             (img.shape[1], img.shape[0]))
+                    if not writer.isOpened():
+                        raise OutputError(f"cannot write video {video} (is the folder writable, the suffix .mp4?)")
+                writer.write(draw(img.copy(), row, ok, text))
+            bar.update()
+            if s.tracked:
+                bar.set_postfix(fps=f"{s.fps:.1f}", dropped=getattr(source, "dropped", 0))
+    except KeyboardInterrupt:
+        s.stop_reason, s.exit_code = "interrupted: keeping what was written", ExitCode.INTERRUPTED
+    except OutputError as exc:
+        s.stop_reason, s.exit_code = str(exc), ExitCode.OUTPUT_ERROR
+    except SourceError as exc:
+        s.stop_reason, s.exit_code = str(exc), ExitCode.SOURCE_ERROR
+    finally:
+        bar.close()
+        if fh:
+            try:
+                fh.close()
+            except OSError as exc:
+                if s.exit_code == ExitCode.OK:
+                    s.stop_reason, s.exit_code = f"closing {out_txt} failed: {exc}", ExitCode.OUTPUT_ERROR
+        if writer is not None:
+            writer.release()
+        s.dropped = getattr(source, "dropped", 0)
+    if s.exit_code == ExitCode.OK:
+        if s.skipped:
+            s.exit_code = ExitCode.FRAMES_SKIPPED
+        elif link is not None and (link.link_lost or link.send_errors):
+            s.exit_code = ExitCode.LINK_ERROR
+            s.stop_reason = (f"MAVLink: the ground station on {link.url} went silent" if link.link_lost
+                             else f"MAVLink: {link.send_errors} messages could not be sent to {link.url}")
+    if s.stop_reason:
+        print(f"matrack-rt track: {s.stop_reason}", file=sys.stderr)
+    return s
