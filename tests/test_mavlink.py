@@ -118,17 +118,26 @@ def scene(i):
 
 
 class GroundStation:
+    """The other end: a pymavlink endpoint on 127.0.0.1 that keeps every message it receives."""
+
     def __init__(self, port):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190,
                                                dialect="common")
+        self.received = []
 
     def wait(self, kind, timeout=5.0, **match):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            msg = self.conn.recv_match(type=kind, blocking=True, timeout=0.2)
-            if msg is not None and all(getattr(msg, k) == v for k, v in match.items()):
+            msg = self.conn.recv_match(blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            self.received.append(msg)
+            if msg.get_type() == kind and all(getattr(msg, k) == v for k, v in match.items()):
                 return msg
         raise AssertionError(f"no {kind} {match} within {timeout} s")
+
+    def of(self, kind):
+        return [msg for msg in self.received if msg.get_type() == kind]
 
     def command(self, cmd, *params):
         p = (list(params) + [0.0] * 7)[:7]
@@ -146,49 +155,64 @@ def test_ground_station_session(tmp_path, micro_export):
     runner = threading.Thread(target=lambda: result.update(s=run_track(
         Tracker(str(g1), lost_threshold=0.0), src, None, out, progress=False, link=link)))
     runner.start()
+    frame_no = 0
+
+    def frame():
+        """Hand over the next frame; every frame answers exactly one status message."""
+        nonlocal frame_no
+        src.q.put(scene(frame_no))
+        frame_no += 1
+        return gcs.wait("CAMERA_TRACKING_IMAGE_STATUS")
+
+    def until_ack(cmd):
+        """Frames until the command's ACK is in (a command is read when the next frame comes)."""
+        for _ in range(20):
+            frame()
+            acks = [a for a in gcs.of("COMMAND_ACK") if a.command == cmd]
+            if acks:
+                return acks[-1]
+            time.sleep(0.05)
+        raise AssertionError("no COMMAND_ACK")
+
     try:
-        src.q.put(scene(0))
-        hb = gcs.wait("HEARTBEAT")
+        assert frame().tracking_status == m.CAMERA_TRACKING_STATUS_FLAGS_IDLE
+        hb = gcs.of("HEARTBEAT")[0]
         assert hb.type == m.MAV_TYPE_CAMERA and hb.get_srcComponent() == m.MAV_COMP_ID_CAMERA
-        idle = gcs.wait("CAMERA_TRACKING_IMAGE_STATUS")
-        assert idle.tracking_status == m.CAMERA_TRACKING_STATUS_FLAGS_IDLE
         # a rectangle outside the image is denied, with the reason as STATUSTEXT
         gcs.command(m.MAV_CMD_CAMERA_TRACK_RECTANGLE, 0.5, 0.5, 1.4, 0.9)
-        time.sleep(0.1)
-        src.q.put(scene(1))
-        ack = gcs.wait("COMMAND_ACK")
-        assert ack.command == m.MAV_CMD_CAMERA_TRACK_RECTANGLE and ack.result == m.MAV_RESULT_DENIED
-        assert "outside the image" in gcs.wait("STATUSTEXT").text
+        assert until_ack(m.MAV_CMD_CAMERA_TRACK_RECTANGLE).result == m.MAV_RESULT_DENIED
+        assert "outside the image" in gcs.of("STATUSTEXT")[-1].text
         # start on a rectangle: accepted, then one active status per frame
         gcs.command(m.MAV_CMD_CAMERA_TRACK_RECTANGLE, 100 / W, 100 / H, 140 / W, 140 / H)
-        time.sleep(0.1)
-        statuses = []
-        for i in range(2, 12):
-            src.q.put(scene(i))
-            if i == 2:
-                ack = gcs.wait("COMMAND_ACK")
-                assert ack.result == m.MAV_RESULT_ACCEPTED and ack.target_system == 255
-            statuses.append(gcs.wait("CAMERA_TRACKING_IMAGE_STATUS"))
-        assert all(s.tracking_status == m.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE for s in statuses)
-        assert all(s.tracking_mode == m.CAMERA_TRACKING_MODE_RECTANGLE for s in statuses)
+        gcs.received.clear()
+        ack = until_ack(m.MAV_CMD_CAMERA_TRACK_RECTANGLE)
+        assert ack.result == m.MAV_RESULT_ACCEPTED and ack.target_system == 255
+        start = frame_no - 1  # the frame that took the command
+        for _ in range(10):
+            frame()
         gcs.command(m.MAV_CMD_CAMERA_STOP_TRACKING)
-        time.sleep(0.1)
-        src.q.put(scene(12))
-        assert gcs.wait("COMMAND_ACK").command == m.MAV_CMD_CAMERA_STOP_TRACKING
-        stopped = gcs.wait("CAMERA_TRACKING_IMAGE_STATUS")
-        assert stopped.tracking_status == m.CAMERA_TRACKING_STATUS_FLAGS_IDLE
+        until_ack(m.MAV_CMD_CAMERA_STOP_TRACKING)
+        stopped = frame_no - 1
     finally:
         src.q.put(None)
         runner.join(10)
         link.close()
+    statuses = gcs.of("CAMERA_TRACKING_IMAGE_STATUS")  # since the accepted command
     rows = np.loadtxt(out, delimiter=",")
-    assert rows.shape == (13, 4)
-    assert (rows[:2] == 0).all() and (rows[12] == 0).all()  # not tracking: 0,0,0,0
-    np.testing.assert_allclose(rows[2], (100, 100, 40, 40), atol=0.01)  # init on the commanded rectangle
-    for row, st in zip(rows[2:12], statuses):
-        x, y, w, h = row
-        np.testing.assert_allclose([st.rec_top_x, st.rec_top_y, st.rec_bottom_x, st.rec_bottom_y],
-                                   [x / W, y / H, (x + w) / W, (y + h) / H], atol=1e-4)
+    assert rows.shape == (frame_no, 4)
+    assert (rows[:start] == 0).all() and (rows[stopped:] == 0).all()  # not tracking: 0,0,0,0
+    np.testing.assert_allclose(rows[start], (100, 100, 40, 40), atol=0.01)  # init on the commanded rectangle
+    first = frame_no - len(statuses)
+    for i, st in enumerate(statuses, first):
+        if start <= i < stopped:
+            x, y, w, h = rows[i]
+            assert st.tracking_status == m.CAMERA_TRACKING_STATUS_FLAGS_ACTIVE
+            assert st.tracking_mode == m.CAMERA_TRACKING_MODE_RECTANGLE
+            np.testing.assert_allclose([st.rec_top_x, st.rec_top_y, st.rec_bottom_x, st.rec_bottom_y],
+                                       [x / W, y / H, (x + w) / W, (y + h) / H], atol=1e-4)
+        else:
+            assert st.tracking_status == m.CAMERA_TRACKING_STATUS_FLAGS_IDLE and math.isnan(st.rec_top_x)
+    assert stopped - start >= 11
     assert result["s"].exit_code == ExitCode.OK and result["s"].inits == 1
 
 
