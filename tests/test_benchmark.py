@@ -25,3 +25,34 @@ def test_fps_benchmark_writes_json(micro_export, tmp_path):
     assert rep["torch"] and rep["torch"][0]["fps"] > 0
     assert "ort_fp32_vs_torch_eager_threads1" in rep["ratios"]
     assert "graph1_p50_ms_iobinding" in rep["ablations"]
+
+
+def test_soak_benchmark_writes_windows_and_thread_check(micro_export, tmp_path):
+    _, g1 = micro_export
+    out = tmp_path / "soak.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--model", str(g1), "--frames", "60",
+                        "--window", "20", "--reinit-every", "25", "--threads", "2", "--thread-frames", "8",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    assert [w["end_frame"] for w in rep["single"]["windows"]] == [20, 40, 60]
+    assert all(w["rss_mb"] > 0 and w["p99_ms"] >= w["p50_ms"] > 0 for w in rep["single"]["windows"])
+    assert rep["shared_model_threads"]["threaded_equals_sequential"] is True
+    assert rep["shared_model_threads"]["frames"] == 2 * 7
+
+
+def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_path):
+    from matrack_rt.synth import SceneConfig, write_dataset
+
+    _, g1 = micro_export
+    root = tmp_path / "synth"
+    write_dataset(root, 2, 15, 1_000_300, SceneConfig(width=160, height=120, backgrounds="procedural"))
+    out = tmp_path / "ntc.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ntc_ablation.py"), str(g1), "--dataset",
+                        "synthetic", "--root", str(root), "--lost-thresholds", "0,0.2", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    assert rep["updates_off"]["updates"] == 0 and rep["updates_off"]["ntc_runs"] == 0
+    assert rep["updates_on"]["frames"] == rep["updates_off"]["frames"] == 2 * 14
+    assert rep["updates_on"]["ntc_runs"] > 0 and set(rep["lost_threshold_sweep"]) == {"0.0", "0.2"}
