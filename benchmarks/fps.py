@@ -316,7 +316,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--box", help="x,y,w,h of the target in the video's first frame")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
-    ap.add_argument("--threads", default="1,2", help="comma-separated intra-op thread counts")
+    ap.add_argument("--threads", default="default,1,2",
+                    help="comma-separated graph-1 intra-op thread counts; 'default' = what Tracker() picks")
+    ap.add_argument("--spin", default="on", help="comma-separated: on, off (intra-op threads spinning while idle)")
+    ap.add_argument("--baseline-model", type=Path, help="also run this model's variants in the same run (e.g. the previous shipped model)")
     ap.add_argument("--providers", help="comma-separated providers (default: every available one)")
     ap.add_argument("--variants", default="fp32,int8,int8s,fp16", help="precision variants to run when their files exist")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch reference")
@@ -330,32 +333,43 @@ def main(argv: list[str] | None = None) -> int:
 
     model = args.model or default_model_path()
     frames, box, source = load_frames(args)
-    threads = [int(t) for t in args.threads.split(",")]
+    threads = [None if t == "default" else int(t) for t in args.threads.split(",")]
+    spins = [{"on": True, "off": False}[v] for v in args.spin.split(",")]
     providers = args.providers.split(",") if args.providers else [p for p in ort.get_available_providers() if p != "AzureExecutionProvider"]
-    variants = {}
-    for v in args.variants.split(","):
-        p = model.with_name(model.name[: -len(".onnx")] + VARIANT_SUFFIX[v] + ".onnx")
-        if p.is_file() and Path(ntc_path_for(str(p))).is_file():
-            variants[v] = p
+    def variants_of(m: Path, label: str = "") -> dict:
+        found = {}
+        for v in args.variants.split(","):
+            p = m.with_name(m.name[: -len(".onnx")] + VARIANT_SUFFIX[v] + ".onnx")
+            if p.is_file() and Path(ntc_path_for(str(p))).is_file():
+                found[label + v] = p
+        return found
+
+    variants = variants_of(model)
+    runs = dict(variants)
+    if args.baseline_model:
+        runs.update(variants_of(args.baseline_model, "base:"))
     report = {"machine": machine(), "model": str(model), "source": source, "frames": args.frames,
               "warmup": args.warmup, "results": [], "torch": [], "peer": None, "configs": [], "ratios": {}}
     print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | onnxruntime {ort.__version__}")
     print(f"model {model} | {source} | {args.frames} frames after {args.warmup} warm-up")
     hdr = f"{'variant':<7}{'provider':<24}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
     print(hdr)
-    for v, path in variants.items():
+    for v, path in runs.items():
         for prov in providers:
-            for th in threads:
+            for th, spin in ((t, sp) for t in threads for sp in spins):
                 try:
                     om = OnnxModel(path, providers=[prov] + (["CPUExecutionProvider"] if prov != "CPUExecutionProvider" else []),
-                                   intra_op_threads=th)
+                                   intra_op_threads=th, spin=spin)
                 except Exception as exc:  # a provider that cannot load this variant is reported, not fatal
                     report["results"].append({"variant": v, "provider": prov, "threads": th, "error": str(exc)})
                     continue
-                r = {"variant": v, "provider": prov, "threads": th, "precision": om.metadata.precision,
+                label = "default" if th is None else th
+                r = {"variant": v, "model": path.name, "provider": prov, "threads": label,
+                     "resolved_threads": om.intra_op_threads, "spin": spin, "precision": om.metadata.precision,
                      **bench_tracker(om, frames, box, args.frames, args.warmup)}
                 report["results"].append(r)
-                print(f"{v:<7}{prov:<24}{th:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}"
+                thr = f"{label if th is not None else 'd' + str(om.intra_op_threads)}{'' if spin else 's'}"
+                print(f"{v:<10}{prov:<21}{thr:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}"
                       f"{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}{r['crop_ms']:>6.2f}{r['decode_ms']:>7.3f}"
                       f"{r['python_other_ms']:>6.2f}{100 * r['outside_sessions_fraction']:>7.1f}%", flush=True)
                 del om
@@ -364,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
             import torch
 
             backend = torch_backend_for(OnnxModel(model, providers=["CPUExecutionProvider"]).metadata)
-            for th in threads:
+            for th in sorted({t for t in threads if t}):
                 torch.set_num_threads(th)
                 r = {"variant": "torch-eager", "threads": th, **bench_tracker(backend, frames, box, max(10, args.frames // 3), min(10, args.warmup))}
                 report["torch"].append(r)
@@ -377,8 +391,9 @@ def main(argv: list[str] | None = None) -> int:
         report["peer"] = {"name": "cv2.TrackerNano (NanoTrack v2)", **r}
         print(f"{'peer':<7}{'cv2.TrackerNano':<24}{'':>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}")
     # ratios, all from this run
-    cpu = {(r["variant"], r["threads"]): r for r in report["results"] if r.get("provider") == "CPUExecutionProvider" and "fps" in r}
-    for th in threads:
+    cpu = {(r["variant"], r["threads"]): r for r in report["results"]
+           if r.get("provider") == "CPUExecutionProvider" and "fps" in r and r.get("spin", True)}
+    for th in [t if t is not None else "default" for t in threads]:
         t = next((r for r in report["torch"] if r["threads"] == th), None)
         if ("fp32", th) in cpu and t:
             report["ratios"][f"ort_fp32_vs_torch_eager_threads{th}"] = cpu[("fp32", th)]["fps"] / t["fps"]
@@ -387,13 +402,34 @@ def main(argv: list[str] | None = None) -> int:
                 report["ratios"][f"{v}_vs_fp32_threads{th}"] = cpu[(v, th)]["fps"] / cpu[("fp32", th)]["fps"]
         if report["peer"] and ("fp32", th) in cpu:
             report["ratios"][f"ort_fp32_vs_nanotrack_threads{th}"] = cpu[("fp32", th)]["fps"] / report["peer"]["fps"]
+    def best_of(rows):
+        rows = [r for r in rows if "fps" in r]
+        return max(rows, key=lambda r: r["fps"]) if rows else None
+
+    ours = [r for r in report["results"] if not r["variant"].startswith("base:")]
+    best, base_best = best_of(ours), best_of([r for r in report["results"] if r["variant"].startswith("base:")])
+    default = next((r for r in ours if r["variant"] == "fp32" and r["threads"] == "default" and r.get("spin", True)
+                    and "fps" in r), None)
+    if best:
+        pick = lambda r: {k: r[k] for k in ("variant", "model", "threads", "resolved_threads", "spin", "fps", "p50_ms")}  # noqa: E731
+        summary = {"best": pick(best), "tracker_default": pick(default) if default else None}
+        if default:
+            summary["default_vs_best"] = default["fps"] / best["fps"]
+        if report["peer"]:
+            summary["best_vs_nanotrack"] = best["fps"] / report["peer"]["fps"]
+        if base_best:
+            summary["baseline_best"] = pick(base_best)
+            summary["best_vs_baseline_best"] = best["fps"] / base_best["fps"]
+        report["summary"] = summary
+        print("summary: " + json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
     if report["ratios"]:
         print("ratios: " + ", ".join(f"{k} {v:.2f}x" for k, v in report["ratios"].items()))
     if args.configs:
-        print(f"configurations ({max(threads)} threads, graph 1 only, random weights):")
-        report["configs"] = bench_configs(args.configs.split(","), max(threads), args.config_frames)
+        nmax = max(t for t in threads if t) if any(threads) else 1
+        print(f"configurations ({nmax} threads, graph 1 only, random weights):")
+        report["configs"] = bench_configs(args.configs.split(","), nmax, args.config_frames)
     if args.ablations:
-        report["ablations"] = ablations(model, frames, box, max(threads), args.frames)
+        report["ablations"] = ablations(model, frames, box, max([t for t in threads if t] or [1]), args.frames)
         print("ablations: " + ", ".join(f"{k} {v:.2f}" for k, v in report["ablations"].items()))
     if args.drift_sequences:
         report["drift"] = drift(variants, args.drift_sequences)

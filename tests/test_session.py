@@ -101,3 +101,27 @@ def test_sessions_run_on_random_inputs(micro_export, rng):
     out = m.run_graph1(t, t, (rng.random((1, 64, 64, 3)) * 255).astype(np.uint8))
     assert out["score_map"].shape == (1, 1, 4, 4)
     assert 0 < m.run_ntc(out["search_tokens"], out["dynamic_tokens"]) < 1
+
+
+@pytest.mark.parametrize("props, expected", [
+    ({"matrack_rt.intra_op_threads": "2", "matrack_rt.gflops": "0.9"}, 2),  # the model's own choice wins
+    ({"matrack_rt.gflops": "0.94"}, 1),                                      # edge-sized: one thread
+    ({"matrack_rt.gflops": "142.6"}, 0),                                     # base-sized: all cores
+    ({"matrack_rt.search_size": "128"}, 1),                                  # older exports: by crop size
+    ({"matrack_rt.search_size": "256"}, 0),
+    ({"matrack_rt.intra_op_threads": "many", "matrack_rt.gflops": "0.9"}, 1),  # malformed: ignored
+])
+def test_default_intra_op_threads(props, expected):
+    from matrack_rt.session import default_intra_op_threads
+
+    assert default_intra_op_threads(props) == expected
+
+
+def test_auto_threads_and_spin_options(micro_export):
+    from matrack_rt import OnnxModel
+
+    _, g1 = micro_export
+    assert OnnxModel(g1).intra_op_threads == 1  # micro is tiny
+    assert OnnxModel(g1, intra_op_threads=2, spin=False).intra_op_threads == 2
+    with pytest.raises(ValueError, match="spin"):
+        OnnxModel(g1, spin="no")

@@ -88,13 +88,39 @@ def default_providers() -> list[str]:
     return provs + ["CPUExecutionProvider"]
 
 
-def _session(path: Path, providers: list[str], threads: int) -> ort.InferenceSession:
+# Graphs up to this many GFLOPs per frame run on one intra-op thread by default. Measured with
+# benchmarks/fps.py on the 2-core development machine: the edge graph (~1 GFLOP) is faster end to
+# end on 1 thread than on 2 (two sessions' spinning pools and OpenCV contend for the cores), while
+# base-sized graphs (tens of GFLOPs) gain from every core.
+SMALL_GRAPH_GFLOPS = 3.0
+
+
+def default_intra_op_threads(props: dict[str, str]) -> int:
+    """Threads for graph 1 when the caller did not choose: the model's own recommendation
+    (``matrack_rt.intra_op_threads`` in its metadata, e.g. from a calibration run), else 1 for a
+    small graph and 0 (all cores) for a big one."""
+    if "matrack_rt.intra_op_threads" in props:
+        try:
+            return max(int(props["matrack_rt.intra_op_threads"]), 0)
+        except ValueError:
+            pass
+    try:
+        gflops = float(props["matrack_rt.gflops"])
+    except (KeyError, ValueError):
+        # graphs exported before the GFLOPs were recorded: the crop size tells edge from base
+        gflops = 1.0 if int(props.get("matrack_rt.search_size", "256")) <= 160 else 100.0
+    return 1 if gflops <= SMALL_GRAPH_GFLOPS else 0
+
+
+def _session(path: Path, providers: list[str], threads: int, spin: bool = True) -> ort.InferenceSession:
     if not path.is_file():
         raise ModelFileError(f"model file not found: {path}")
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     if threads:
         opts.intra_op_num_threads = threads
+    if not spin:  # idle pool threads sleep instead of spinning (frees cores for the rest of the loop)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
     try:
@@ -126,13 +152,19 @@ class OnnxModel:
         path: graph 1 (backbone + head). Graph 2 is ``ntc_path`` or, by default, the file beside it
             named ``<name>.ntc.onnx`` for ``<name>.onnx``.
         providers: onnxruntime execution providers; default :func:`default_providers`.
-        intra_op_threads: threads per session (0 = onnxruntime's default, all cores).
+        intra_op_threads: graph-1 threads; ``None`` (default) = :func:`default_intra_op_threads`
+            (the model's recommendation, else 1 for small graphs), 0 = all cores. The NTC graph
+            (a few MFLOPs) always runs on one thread.
+        spin: let idle intra-op threads spin (onnxruntime's default) or sleep.
     """
 
     def __init__(self, path: str | os.PathLike, ntc_path: str | os.PathLike | None = None, *,
-                 providers: list[str] | None = None, intra_op_threads: int = 0) -> None:
-        if not isinstance(intra_op_threads, int) or intra_op_threads < 0:
-            raise ModelMismatchError(f"intra_op_threads must be an int >= 0, got {intra_op_threads!r}")
+                 providers: list[str] | None = None, intra_op_threads: int | None = None,
+                 spin: bool = True) -> None:
+        if intra_op_threads is not None and (not isinstance(intra_op_threads, int) or intra_op_threads < 0):
+            raise ModelMismatchError(f"intra_op_threads must be None or an int >= 0, got {intra_op_threads!r}")
+        if not isinstance(spin, bool):
+            raise ModelMismatchError(f"spin must be True or False, got {spin!r}")
         if not isinstance(path, (str, os.PathLike)):
             raise ModelFileError(f"model must be a path to an .onnx file, got {type(path).__name__}")
         self.path = Path(path)
@@ -141,13 +173,18 @@ class OnnxModel:
         unknown = [p for p in self.providers if p not in ort.get_available_providers()]
         if unknown:
             raise ModelMismatchError(f"providers {unknown} not available; this onnxruntime offers {ort.get_available_providers()}")
-        self._g1 = _session(self.path, self.providers, intra_op_threads)
+        self._g1 = _session(self.path, self.providers, intra_op_threads or 0, spin)
+        if intra_op_threads is None:
+            intra_op_threads = default_intra_op_threads(self._g1.get_modelmeta().custom_metadata_map)
+            if intra_op_threads:  # rebuild with the chosen count (metadata needs a session to read)
+                self._g1 = _session(self.path, self.providers, intra_op_threads, spin)
+        self.intra_op_threads = intra_op_threads
         if not self.ntc_path.is_file():
             raise ModelFileError(
                 f"NTC graph not found: {self.ntc_path} (expected beside {self.path.name} as "
                 f"{Path(ntc_path_for(self.path.name)).name}, or pass ntc_path=)"
             )
-        self._g2 = _session(self.ntc_path, self.providers, intra_op_threads)
+        self._g2 = _session(self.ntc_path, self.providers, 1, spin)
         self.metadata = ModelMetadata.from_props(self._g1.get_modelmeta().custom_metadata_map, str(self.path))
         meta2 = ModelMetadata.from_props(self._g2.get_modelmeta().custom_metadata_map, str(self.ntc_path))
         if self.metadata.role != ROLE_BACKBONE or meta2.role != ROLE_NTC:

@@ -151,7 +151,9 @@ class Tracker:
             trackers), or another backend; ``None`` = the shipped default model.
         ntc_model: path of graph 2 when it is not beside graph 1 as ``<name>.ntc.onnx``.
         providers: onnxruntime execution providers (default: the best available, CPU last).
-        intra_op_threads: onnxruntime threads per session (0 = all cores).
+        intra_op_threads: graph-1 onnxruntime threads; None (default) = the model's
+            recommendation, else 1 for small graphs such as edge (faster end to end on a small
+            CPU), all cores for big ones; 0 = all cores.
         hanning: multiply the score map by a Hanning window before taking the peak.
         update_band: NTC band ``(low, high)``; the dynamic template is replaced when
             low <= s_c <= high. Default: the model's metadata (0.5, 1.0); the paper's literal
@@ -165,7 +167,7 @@ class Tracker:
     """
 
     def __init__(self, model: str | os.PathLike | Backend | None = None, *, ntc_model=None,
-                 providers: list[str] | None = None, intra_op_threads: int = 0, hanning: bool = True,
+                 providers: list[str] | None = None, intra_op_threads: int | None = None, hanning: bool = True,
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
                  lost_threshold: float | None = None, clip_margin: float = 2.0,
                  template_updates: bool = True) -> None:

@@ -27,7 +27,7 @@ class TrackerSpec:
     kind: str
     model: str | None = None
     name: str | None = None
-    threads: int = 0
+    threads: int | None = None  # graph-1 threads (None: the model's default)
 
     def __post_init__(self) -> None:
         if self.kind not in TRACKER_KINDS:

@@ -101,6 +101,9 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
     g2_path = Path(ntc_path_for(str(g1_path)))
     g1_path.parent.mkdir(parents=True, exist_ok=True)
     mid = model_id(model)
+    from .matrack import count_flops
+
+    gflops = f"{count_flops(model) / 1e9:.3f}"  # graph 1 + NTC; the runtime picks its thread default by it
     ins = model.example_inputs(generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         args1 = tuple(ins[k] for k in GRAPH1_INPUTS)
@@ -114,7 +117,7 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
         tmp = path.with_name(path.name + ".tmp")
         _export(module, args, tmp, names_in, names_out, opset)
         proto = onnx.load(str(tmp))
-        set_metadata(proto, metadata_for(model, role, mid))
+        set_metadata(proto, {**metadata_for(model, role, mid), "matrack_rt.gflops": gflops})
         onnx.checker.check_model(proto, full_check=True)
         onnx.save(proto, str(tmp))
         tmp.replace(path)
