@@ -85,6 +85,7 @@ class TrainConfig:
     # Wall-clock budget of this invocation in minutes (0: none): when it is spent the run writes
     # last.pt and stops cleanly; the next invocation resumes from there.
     time_budget_minutes: float = 0.0
+    device: str = "auto"  # "auto" (CUDA when available), "cpu" or "cuda"
     sources: tuple[SourceConfig, ...] = (SourceConfig("synthetic", 3.0), SourceConfig("still", 1.0))
     jitter: JitterConfig = JitterConfig()
     ntc: NTCStageConfig = NTCStageConfig()
@@ -94,6 +95,8 @@ class TrainConfig:
             raise ConfigError(f"steps >= 0, batch_size >= 1 and lr > 0 required, got {self.steps}, {self.batch_size}, {self.lr}")
         if not self.sources:
             raise ConfigError("at least one [[sources]] entry is required")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
             raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
                               f"{self.stem_lr_scale}, {self.time_budget_minutes}")
@@ -203,9 +206,9 @@ def stage1_loss(out: dict, batch: dict, cfg: TrainConfig, world: int = 1) -> tup
     return loss, {"ce": ce.item(), "siou": siou.item(), "l1": l1.item(), "iou": iou.item()}
 
 
-def _out_of_time(deadline: float, world: int) -> bool:
+def _out_of_time(deadline: float, world: int, device: torch.device | None = None) -> bool:
     """True once the wall-clock budget is spent (rank 0 decides, so all ranks stop together)."""
-    flag = torch.tensor(float(time.time() >= deadline))
+    flag = torch.tensor(float(time.time() >= deadline), device=device)
     if world > 1:
         dist.broadcast(flag, 0)
     return bool(flag.item())
@@ -232,6 +235,14 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
     mcfg = get_config(cfg.model).replace(**cfg.model_overrides) if cfg.model_overrides else get_config(cfg.model)
     torch.manual_seed(cfg.seed)
     model = MATrack(mcfg)
+    device = torch.device("cuda" if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()) else "cpu")
+    if world > 1 and device.type == "cuda":
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        device = torch.device("cuda", torch.cuda.current_device())
+
+    def on_device(batch: dict) -> dict:
+        return {k: v.to(device, non_blocking=True) for k, v in batch.items()} if device.type != "cpu" else batch
+
     deadline = time.time() + cfg.time_budget_minutes * 60 if cfg.time_budget_minutes else math.inf
     if cfg.init_from:
         report = load_pretrained_vit(model, torch.load(cfg.init_from, map_location="cpu", weights_only=True))
@@ -250,6 +261,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         n = model.patch_embed.load_imagenet(cfg.stem_weights)
         if rank == 0:
             print(f"stem: {n} tensors from {cfg.stem_weights}")
+    model.to(device)
     (out / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2, default=str))
     log_path = out / "log.jsonl"
     budget = max_steps if max_steps is not None else math.inf
@@ -279,16 +291,17 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             opt.load_state_dict(opt_state)
         net = PredictView(model)  # what DDP wraps: prediction with logits
         if world > 1:
-            net = nn.parallel.DistributedDataParallel(net)
+            net = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
         t0, done0 = time.time(), done
-        while step < cfg.steps and done < budget and not _out_of_time(deadline, world):
+        while step < cfg.steps and done < budget and not _out_of_time(deadline, world, device):
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
-            batch = next(batches)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16 and not torch.cuda.is_available()):
+            batch = on_device(next(batches))
+            # bf16 autocast on either device (on the CPU it was the fastest here; on GPUs it is native)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 pred = net(batch["template_static"], batch["template_dynamic"], batch["search"])
             loss, parts = stage1_loss(pred, batch, cfg, world)
             opt.zero_grad(set_to_none=True)
@@ -323,16 +336,16 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             opt.load_state_dict(opt_state)
         conf_net = ConfidenceView(model)
         if world > 1:
-            conf_net = nn.parallel.DistributedDataParallel(conf_net)
+            conf_net = nn.parallel.DistributedDataParallel(
+                conf_net, device_ids=[device.index] if device.type == "cuda" else None)
         model.eval()
         model.ntc.train()
         jit = dataclasses.replace(cfg.jitter, negative_probability=nc.negative_probability)
         batches = _loader(cfg, mcfg, jit, nc.batch_size, rank, world, step, cfg.seed + 7919)
         t0, done0 = time.time(), done
-        while step < nc.steps and done < budget and not _out_of_time(deadline, world):
-            batch = next(batches)
-            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16,
-                                                 enabled=cfg.bf16 and not torch.cuda.is_available()):
+        while step < nc.steps and done < budget and not _out_of_time(deadline, world, device):
+            batch = on_device(next(batches))
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
                 pred = model.predict(batch["template_static"], batch["template_dynamic"], batch["search"])
             box = decode_argmax(pred["score_map"].float(), pred["size_map"].float(), pred["offset_map"].float())
             iou = box_iou_cxcywh(box, batch["box"])
