@@ -319,6 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", default="default,1,2",
                     help="comma-separated graph-1 intra-op thread counts; 'default' = what Tracker() picks")
     ap.add_argument("--spin", default="on", help="comma-separated: on, off (intra-op threads spinning while idle)")
+    ap.add_argument("--backends", default="", help="also run graph 1 + NTC on these engines: openvino, openvino-bf16, opencv")
     ap.add_argument("--baseline-model", type=Path, help="also run this model's variants in the same run (e.g. the previous shipped model)")
     ap.add_argument("--providers", help="comma-separated providers (default: every available one)")
     ap.add_argument("--variants", default="fp32,int8,int8s,fp16", help="precision variants to run when their files exist")
@@ -352,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
               "warmup": args.warmup, "results": [], "torch": [], "peer": None, "configs": [], "ratios": {}}
     print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | onnxruntime {ort.__version__}")
     print(f"model {model} | {source} | {args.frames} frames after {args.warmup} warm-up")
-    hdr = f"{'variant':<7}{'provider':<24}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
+    hdr = f"{'variant':<10}{'provider':<21}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
     print(hdr)
     for v, path in runs.items():
         for prov in providers:
@@ -373,6 +374,21 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}{r['crop_ms']:>6.2f}{r['decode_ms']:>7.3f}"
                       f"{r['python_other_ms']:>6.2f}{100 * r['outside_sessions_fraction']:>7.1f}%", flush=True)
                 del om
+    for kind in [b for b in args.backends.split(",") if b]:
+        from matrack_rt.backends import make_backend
+
+        opts = {"precision": "bf16"} if kind == "openvino-bf16" else {}
+        try:
+            be = make_backend(kind.split("-")[0], model, threads=1, **opts)
+        except Exception as exc:  # a missing optional engine is reported, not fatal
+            report["results"].append({"variant": "fp32", "provider": kind, "threads": 1, "error": str(exc)})
+            print(f"{kind}: {exc}")
+            continue
+        r = {"variant": "bf16" if kind == "openvino-bf16" else "fp32", "model": model.name, "provider": kind, "threads": 1, "resolved_threads": 1,
+             "spin": True, "precision": getattr(be, "precision", "f32"), **bench_tracker(be, frames, box, args.frames, args.warmup)}
+        report["results"].append(r)
+        print(f"{r['variant']:<10}{kind:<21}{1:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}"
+              f"{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)
     if not args.no_torch:
         try:
             import torch

@@ -1,37 +1,56 @@
 #!/usr/bin/env bash
 # Rebuild the shipped default model and every figure of models/MODEL_CARD.md.
-# Run from the repository root with the torch extra installed (README set-up). CPU only.
+# Run from the repository root with the torch extra installed (README set-up). CPU only; the GPU
+# stage (models/gpu_train.sh) is optional.
 set -euo pipefail
 export GLIBC_TUNABLES=glibc.malloc.mmap_threshold=4294967296   # halves the CPU step time (DESIGN.md 5)
+dev=../shared/data/real/dev
 
-# 1. train (resumes from runs/edge_synth/last.pt when interrupted)
-python -m matrack_rt.train configs/edge_synth.toml
+# 0. pretrained stem and real-appearance data (once per machine; both checked / refused when wrong)
+matrack-rt fetch-weights mobilenet_v2
+[ -d data/extra ] || matrack-rt fetch-data data/extra --sequences ../shared/data/real/train
 
-# 2. choose the lost threshold on validation seeds (disjoint from the test set), export both graphs
-#    with it, then the int8 variant and the compact resumable checkpoint
-matrack-rt synth data/synth_night_val --sequences 10 --frames 120 --backgrounds mixed --first-seed 5000
-python export/export_onnx.py --checkpoint runs/edge_synth/final.pt --out runs/edge_synth/onnx --name matrack_edge
-thr=$(python benchmarks/lost_threshold_sweep.py runs/edge_synth/onnx/matrack_edge.onnx data/synth_night_val \
-      | python -c "import json, sys; print(json.load(sys.stdin)['best_lost_threshold'])")
-python export/export_onnx.py --checkpoint runs/edge_synth/final.pt --out models --name matrack_edge --lost-threshold "$thr"
+# 1. train in stages: each invocation stops cleanly after `time_budget_minutes` and the next one
+#    resumes (runs/edge_real/last.pt, or on a fresh machine the committed checkpoints/edge_real.pt)
+until [ -f runs/edge_real/final.pt ]; do python -m matrack_rt.train configs/edge_real.toml; done
+
+# 2. export; the lost threshold is chosen on dev/ (the validation set: never trained on), then the
+#    int8 variant and the compact resumable checkpoint
+mkdir -p results
+python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out runs/edge_real/onnx --name matrack_edge
+thr=$(python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --dataset otb --root "$dev" \
+      --lost-thresholds 0,0.1,0.2,0.3 --json results/ntc_sweep_dev.json | tail -1 \
+      | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
+python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr"
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
-python -m matrack_rt.train --compact runs/edge_synth/final.pt checkpoints/edge_synth.pt
+python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_real.pt
 
-# 3. held-out synthetic night set (evaluation seeds, never trained on) and the real Crossing sequence
+# 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
+#    low-light model, the held-out synthetic night set (evaluation seeds, never trained on)
+matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
-matrack-rt darken data/crossing_night --dataset otb --root ../shared/data/Crossing --seed 0
 for spec in "matrack models/matrack_edge.onnx MATrack-edge" "matrack models/matrack_edge.int8.onnx MATrack-edge-int8" \
             "nano ../shared/peers/nanotrack_v2 NanoTrackV2" "static - FirstBox"; do
   set -- $spec
   model=(); [ "$2" != "-" ] && model=(--model "$2")
-  matrack-rt eval --dataset synthetic --root data/synth_night_eval --tracker "$1" "${model[@]}" --name "$3" --results results --workers 2 --quiet
-  matrack-rt eval --dataset otb --root ../shared/data/Crossing --tracker "$1" "${model[@]}" --name "$3" --results results --quiet
-  matrack-rt eval --dataset uavdark135 --root data/crossing_night --tracker "$1" "${model[@]}" --name "$3" --results results/night --quiet
+  matrack-rt eval --dataset otb --root "$dev" --tracker "$1" "${model[@]}" --name "$3" --results results/dev --quiet
+  matrack-rt eval --dataset uavdark135 --root data/dev_night --tracker "$1" "${model[@]}" --name "$3" --results results/dev_night --quiet
+  matrack-rt eval --dataset synthetic --root data/synth_night_eval --tracker "$1" "${model[@]}" --name "$3" --results results/synth --workers 2 --quiet
 done
-matrack-rt report results --dataset synthetic --root data/synth_night_eval --json results/synthetic.json
-matrack-rt report results --dataset otb --root ../shared/data/Crossing --json results/crossing.json
-matrack-rt report results/night --dataset uavdark135 --root data/crossing_night --json results/crossing_night.json
+matrack-rt report results/dev --dataset otb --root "$dev" --json results/dev.json
+matrack-rt report results/dev_night --dataset uavdark135 --root data/dev_night --json results/dev_night.json
+matrack-rt report results/synth --dataset synthetic --root data/synth_night_eval --json results/synth.json
 
-# 4. speed, side by side in one run
-python benchmarks/fps.py --peer-nanotrack ../shared/peers/nanotrack_v2 --drift-sequences 10 --ablations \
-  --configs base,small,tiny,edge --config-frames 30 --json benchmarks/results/fps_cpu.json
+# 4. does the NTC earn its place: updates on / off / the paper's band, same frames
+python benchmarks/ntc_ablation.py models/matrack_edge.onnx --dataset otb --root "$dev" --json benchmarks/results/ntc_dev.json
+python benchmarks/ntc_ablation.py models/matrack_edge.onnx --dataset uavdark135 --root data/dev_night --json benchmarks/results/ntc_dev_night.json
+
+# 5. speed on a quiet machine, side by side in one run with NanoTrack and the previous shipped model
+prev=${PREV_MODEL_REV:-07808ca}   # the commit of the previous default model (edge_patch, from scratch)
+mkdir -p runs/prev_model
+for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
+  git show "$prev:models/$f" > "runs/prev_model/$f"
+done
+python benchmarks/fps.py --peer-nanotrack ../shared/peers/nanotrack_v2 --baseline-model runs/prev_model/matrack_edge.onnx \
+  --threads default,1,2 --variants fp32,int8 --json benchmarks/results/fps_cpu_edge_real.json
+python benchmarks/soak.py --json benchmarks/results/soak_cpu.json

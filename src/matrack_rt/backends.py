@@ -1,0 +1,131 @@
+"""Other engines for the same two ``.onnx`` graphs, behind the tracker's ``Backend`` protocol.
+
+- :class:`OpenCVDnnBackend`: ``cv2.dnn`` (OpenCV is already a runtime dependency).
+- :class:`OpenVINOBackend`: OpenVINO's CPU plugin (``pip install 'matrack-rt[openvino]'``). Its
+  precision is always explicit: ``precision="f32"`` (default, matches onnxruntime to ~1e-6) or
+  ``"bf16"`` (faster on CPUs with AMX/AVX-512 BF16, but not exact: judge it by AUC drift). OpenVINO's
+  own default on such CPUs is bf16, which is never used silently here.
+
+Both read and check the graphs' metadata exactly as :class:`~matrack_rt.OnnxModel` does (the pair
+must share one model id), so a ``Tracker`` runs unchanged on any of them:
+``Tracker(OpenVINOBackend("models/matrack_edge.onnx"))``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import ConfigError, ModelFileError, ModelMismatchError
+from .graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, ntc_path_for
+from .session import ModelMetadata, read_metadata
+
+BACKENDS = ("onnxruntime", "openvino", "opencv")
+
+
+def _pair_metadata(path: Path, ntc_path: Path) -> ModelMetadata:
+    for p in (path, ntc_path):
+        if not p.is_file():
+            raise ModelFileError(f"model file not found: {p}")
+    meta = ModelMetadata.from_props({k: v for k, v in read_metadata(path).items()}, str(path))
+    meta2 = ModelMetadata.from_props({k: v for k, v in read_metadata(ntc_path).items()}, str(ntc_path))
+    if meta.role != ROLE_BACKBONE or meta2.role != ROLE_NTC:
+        raise ModelMismatchError(f"graph roles are {meta.role!r} and {meta2.role!r}; expected "
+                                 f"{ROLE_BACKBONE!r} ({path.name}) and {ROLE_NTC!r} ({ntc_path.name})")
+    if meta.model_id != meta2.model_id:
+        raise ModelMismatchError(f"graphs do not belong together: {path.name} has model id {meta.model_id}, "
+                                 f"{ntc_path.name} has {meta2.model_id}")
+    return meta
+
+
+def _paths(path, ntc_path) -> tuple[Path, Path]:
+    if not isinstance(path, (str, os.PathLike)):
+        raise ModelFileError(f"model must be a path to an .onnx file, got {type(path).__name__}")
+    p = Path(path)
+    return p, Path(ntc_path) if ntc_path is not None else Path(ntc_path_for(str(p)))
+
+
+class OpenCVDnnBackend:
+    """Both graphs in ``cv2.dnn`` (CPU target). Not thread-safe: one instance per thread."""
+
+    name = "opencv"
+
+    def __init__(self, path, ntc_path=None, threads: int | None = None) -> None:
+        self.path, self.ntc_path = _paths(path, ntc_path)
+        self.metadata = _pair_metadata(self.path, self.ntc_path)
+        try:
+            self._g1 = cv2.dnn.readNetFromONNX(str(self.path))
+            self._g2 = cv2.dnn.readNetFromONNX(str(self.ntc_path))
+        except cv2.error as exc:
+            raise ModelFileError(f"OpenCV DNN cannot load {self.path.name}: {exc}") from exc
+        if threads:
+            cv2.setNumThreads(threads)  # OpenCV's pool is process-wide
+        self.precision = "f32"
+
+    def run_graph1(self, template_static, template_dynamic, search) -> dict[str, np.ndarray]:
+        for name, value in zip(GRAPH1_INPUTS, (template_static, template_dynamic, search)):
+            self._g1.setInput(value, name)
+        return dict(zip(GRAPH1_OUTPUTS, self._g1.forward(list(GRAPH1_OUTPUTS))))
+
+    def run_ntc(self, search_tokens, dynamic_tokens) -> float:
+        self._g2.setInput(np.ascontiguousarray(search_tokens), "search_tokens")
+        self._g2.setInput(np.ascontiguousarray(dynamic_tokens), "dynamic_tokens")
+        return float(self._g2.forward("confidence").reshape(-1)[0])
+
+
+class OpenVINOBackend:
+    """Both graphs compiled by OpenVINO for its CPU plugin, at an explicit precision."""
+
+    name = "openvino"
+    PRECISIONS = ("f32", "bf16")
+
+    def __init__(self, path, ntc_path=None, precision: str = "f32", threads: int | None = 1,
+                 device: str = "CPU") -> None:
+        if precision not in self.PRECISIONS:
+            raise ConfigError(f"precision must be one of {self.PRECISIONS} (explicit, never OpenVINO's "
+                              f"hardware default), got {precision!r}")
+        try:
+            import openvino as ov
+        except ImportError as exc:
+            raise ModelFileError("the OpenVINO backend needs openvino: pip install 'matrack-rt[openvino]'") from exc
+        self.path, self.ntc_path = _paths(path, ntc_path)
+        self.metadata = _pair_metadata(self.path, self.ntc_path)
+        self.precision = precision
+        config = {"INFERENCE_PRECISION_HINT": precision}
+        if threads:
+            config["INFERENCE_NUM_THREADS"] = int(threads)
+        core = ov.Core()
+        try:
+            self._g1 = core.compile_model(str(self.path), device, config)
+            self._g2 = core.compile_model(str(self.ntc_path), device, {**config, "INFERENCE_NUM_THREADS": 1})
+        except RuntimeError as exc:
+            raise ModelFileError(f"OpenVINO cannot compile {self.path.name}: {exc}") from exc
+        self._req1, self._req2 = self._g1.create_infer_request(), self._g2.create_infer_request()
+        self._out1 = [self._g1.output(n) for n in GRAPH1_OUTPUTS]
+
+    def run_graph1(self, template_static, template_dynamic, search) -> dict[str, np.ndarray]:
+        res = self._req1.infer({"template_static": template_static, "template_dynamic": template_dynamic,
+                                "search": search})
+        # copies: the request's buffers are reused by the next inference
+        return {n: np.array(res[o]) for n, o in zip(GRAPH1_OUTPUTS, self._out1)}
+
+    def run_ntc(self, search_tokens, dynamic_tokens) -> float:
+        res = self._req2.infer({"search_tokens": search_tokens, "dynamic_tokens": dynamic_tokens})
+        return float(np.asarray(next(iter(res.values()))).reshape(-1)[0])
+
+
+def make_backend(kind: str, path, **options):
+    """``onnxruntime`` (:class:`~matrack_rt.OnnxModel`), ``openvino`` or ``opencv`` by name."""
+    if kind == "onnxruntime":
+        from .session import OnnxModel
+
+        threads = options.pop("threads", None)
+        return OnnxModel(path, intra_op_threads=threads, **options)
+    if kind == "openvino":
+        return OpenVINOBackend(path, **options)
+    if kind == "opencv":
+        return OpenCVDnnBackend(path, **options)
+    raise ConfigError(f"unknown backend {kind!r}; expected one of {BACKENDS}")
