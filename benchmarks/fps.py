@@ -1,10 +1,11 @@
 #!/usr/bin/env python
 """End-to-end FPS of the runtime, with the time broken down, and side-by-side references.
 
-    python benchmarks/fps.py [--model M.onnx] [--video V --box x,y,w,h] [--frames 300] [--threads 1,2]
-                             [--variants fp32,int8,int8s,fp16] [--providers CPUExecutionProvider]
-                             [--no-torch] [--peer-nanotrack DIR] [--configs base,small,tiny,edge]
-                             [--drift-sequences K] [--json out.json]
+    python benchmarks/fps.py [--model M.onnx] [--video V --box x,y,w,h] [--frames 300]
+                             [--threads default,1,2] [--spin on,off] [--variants fp32,int8,int8s,fp16]
+                             [--providers CPUExecutionProvider] [--backends openvino,openvino-bf16,opencv]
+                             [--baseline-model PREV.onnx] [--no-torch] [--peer-nanotrack DIR]
+                             [--configs base,small,tiny,edge] [--drift-sequences K] [--json out.json]
 
 Per model variant x execution provider x thread count: warm-up, then N tracked frames (real decoded
 frames: the synthetic night clip, or your video), p50/p90/p99 latency and FPS end to end, split into
@@ -14,6 +15,9 @@ optionally, OpenCV's TrackerNano with the NanoTrack v2 files, so every ratio com
 ``--configs`` adds a table of the named configurations (random weights: speed does not depend on
 them) with GFLOPs and the fraction of this machine's measured fp32 MatMul peak each reaches.
 ``--drift-sequences K`` adds the AUC of each precision variant on K held-out synthetic sequences.
+``--threads default`` is what ``Tracker()`` picks by itself; ``--baseline-model`` runs another
+model's variants in the same run; ``summary`` in the JSON names the best row, the default's share
+of it and the ratio to NanoTrack.
 """
 
 from __future__ import annotations
