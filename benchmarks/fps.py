@@ -282,6 +282,35 @@ def ablations(path: Path, frames, box, threads: int, n: int) -> dict:
     return out
 
 
+def profile_graph1(path: Path, threads: int, n: int, top: int = 12) -> dict:
+    """onnxruntime's per-node profile of graph 1 over ``n`` runs, summed by operator type: the top
+    ops with their share of the node time, and the node count per type."""
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.intra_op_num_threads = threads
+    so.enable_profiling = True
+    with tempfile.TemporaryDirectory() as tmp:
+        so.profile_file_prefix = str(Path(tmp) / "g1")
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        rng = np.random.default_rng(0)
+        feeds = {i.name: rng.integers(0, 256, [int(d) for d in i.shape], dtype=np.uint8) for i in sess.get_inputs()}
+        for _ in range(n):
+            sess.run(None, feeds)
+        trace = json.loads(Path(sess.end_profiling()).read_text())
+    by_op: dict[str, float] = {}
+    nodes: dict[str, set] = {}
+    for ev in trace:
+        if ev.get("cat") == "Node" and ev.get("name", "").endswith("_kernel_time"):
+            op = ev.get("args", {}).get("op_name", "?")
+            by_op[op] = by_op.get(op, 0.0) + ev["dur"]
+            nodes.setdefault(op, set()).add(ev["name"])
+    total = sum(by_op.values()) or 1.0
+    ranked = sorted(by_op.items(), key=lambda kv: -kv[1])
+    return {"runs": n, "node_ms_per_run": total / 1000 / n, "optimized_nodes": sum(len(v) for v in nodes.values()),
+            "top_ops": [{"op": op, "share": round(us / total, 4), "ms_per_run": round(us / 1000 / n, 4),
+                         "nodes": len(nodes[op])} for op, us in ranked[:top]]}
+
+
 def torch_backend_for(meta):
     import torch
 
@@ -333,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config-frames", type=int, default=50)
     ap.add_argument("--drift-sequences", type=int, default=0, help="AUC of each variant on K held-out synthetic sequences")
     ap.add_argument("--ablations", action="store_true", help="also measure the alternatives the runtime rejected")
+    ap.add_argument("--profile", action="store_true", help="onnxruntime's per-operator profile of graph 1 (1 thread)")
     ap.add_argument("--json", type=Path, help="write all results here")
     args = ap.parse_args(argv)
 
@@ -451,6 +481,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.ablations:
         report["ablations"] = ablations(model, frames, box, max([t for t in threads if t] or [1]), args.frames)
         print("ablations: " + ", ".join(f"{k} {v:.2f}" for k, v in report["ablations"].items()))
+    if args.profile:
+        report["profile"] = {v: profile_graph1(p, 1, max(20, args.frames // 3)) for v, p in variants.items()}
+        for v, prof in report["profile"].items():
+            print(f"profile {v}: {prof['optimized_nodes']} nodes, " + ", ".join(
+                f"{o['op']} {100 * o['share']:.0f}%" for o in prof["top_ops"][:6]))
     if args.drift_sequences:
         report["drift"] = drift(variants, args.drift_sequences)
         for v, d in report["drift"].items():

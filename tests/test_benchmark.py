@@ -12,12 +12,21 @@ def test_fps_benchmark_writes_json(micro_export, tmp_path):
     _, g1 = micro_export
     out = tmp_path / "fps.json"
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), "--model", str(g1), "--frames", "12",
-                        "--warmup", "2", "--threads", "1", "--json", str(out), "--ablations"],
+                        "--warmup", "2", "--threads", "default,1", "--spin", "on,off", "--json", str(out), "--ablations",
+                        "--profile", "--backends", "opencv"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     rep = json.loads(out.read_text())
     assert rep["machine"]["cores"] >= 1 and rep["machine"]["onnxruntime"]
-    (row,) = [x for x in rep["results"] if x["variant"] == "fp32"]
+    rows = [x for x in rep["results"] if x["variant"] == "fp32" and x["provider"] == "CPUExecutionProvider"]
+    assert {(r["threads"], r["spin"]) for r in rows} == {("default", True), ("default", False), (1, True), (1, False)}
+    row = next(r for r in rows if r["threads"] == 1 and r["spin"])
+    assert next(r for r in rows if r["threads"] == "default")["resolved_threads"] == 1  # micro is small
+    assert any(r["provider"] == "opencv" and r["fps"] > 0 for r in rep["results"])
+    prof = rep["profile"]["fp32"]
+    assert prof["optimized_nodes"] > 10 and 0.99 <= sum(o["share"] for o in prof["top_ops"]) <= 1.0001 or \
+        len(prof["top_ops"]) == 12
+    assert rep["summary"]["tracker_default"]["threads"] == "default"
     for key in ("fps", "p50_ms", "p90_ms", "p99_ms", "graph1_ms", "ntc_ms", "crop_ms", "decode_ms",
                 "outside_sessions_fraction"):
         assert row[key] >= 0 or key == "python_other_ms"
