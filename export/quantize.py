@@ -2,12 +2,14 @@
 """Precision variants of an exported model pair (DESIGN.md section 5).
 
     python export/quantize.py MODEL.onnx [--int8-dynamic] [--int8-static] [--fp16] [--calib-frames N]
+                              [--calib-dataset otb --calib-root DIR] [--static-ops MatMul,Conv]
 
 Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and the same model id:
 - ``<stem>.int8.onnx``: dynamic int8, MatMul only, QInt8 weights, after ``quant_pre_process``
   (quantizing the conv head or using QUInt8 measured slower here);
-- ``<stem>.int8s.onnx``: static QDQ int8 (MatMul), calibrated on real crops the tracker makes while
-  following synthetic night sequences;
+- ``<stem>.int8s.onnx``: static QDQ int8 (``--static-ops``, default MatMul and Conv), calibrated on
+  the crops the fp32 tracker makes while following real sequences (``--calib-dataset/--calib-root``,
+  e.g. the training split) or, without them, synthetic night sequences;
 - ``<stem>.fp16.onnx``: fp16 weights via ``onnxruntime.transformers.float16`` with fp32/uint8 I/O
   (on a CPU this halves the file, not the time).
 The NTC graph is tiny and stays fp32 in every variant.
@@ -40,9 +42,11 @@ def _finish(src_meta: dict[str, str], out: Path, src_ntc: Path, precision: str) 
     return out
 
 
-def calibration_crops(model_path: Path, frames: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
-    """Graph-1 feeds recorded while the fp32 model tracks synthetic night sequences (eval seeds
-    far from the benchmark's, so calibration never sees benchmark frames)."""
+def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str | None = None,
+                      root: str | None = None) -> list[dict[str, np.ndarray]]:
+    """Graph-1 feeds recorded while the fp32 model tracks real sequences of ``dataset`` at ``root``
+    (half of them darkened by the low-light model, as the tracker meets them at night), or, without
+    a dataset, synthetic night sequences (eval seeds far from the benchmark's)."""
     from matrack_rt import OnnxModel, Tracker
     from matrack_rt.synth import EVAL_SEED_BASE, SceneConfig, make_sequence
 
@@ -59,6 +63,26 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0) -> list[dict
         def run_ntc(self, st, dt):
             return base.run_ntc(st, dt)
 
+    if dataset:
+        import cv2
+
+        from matrack_rt.eval.datasets import load_dataset
+        from matrack_rt.lowlight import apply_low_light, sample_low_light
+
+        rng = np.random.default_rng(seed)
+        seqs = load_dataset(dataset, root)
+        per_seq = max(2, frames // len(seqs) + 1)
+        for k, s in enumerate(seqs):
+            night = sample_low_light(rng) if k % 2 else None
+            imgs = [cv2.imread(f) for f in s.frames[: per_seq + 1]]
+            if night:
+                imgs = [apply_low_light(im, night, rng) for im in imgs]
+            t = Tracker(Recorder())
+            t.init(imgs[0], s.ground_truth[0])
+            for im in imgs[1:]:
+                t.track(im)
+        rng.shuffle(feeds)
+        return feeds[:frames]
     k = 0
     while len(feeds) < frames:
         seq = make_sequence(EVAL_SEED_BASE + 900_000 + seed + k, 40, SceneConfig(backgrounds="procedural"))
@@ -82,11 +106,12 @@ def int8_dynamic(model: Path) -> Path:
     return _finish(_meta(model), out, _ntc(model), "int8-dynamic")
 
 
-def int8_static(model: Path, calib_frames: int) -> Path:
+def int8_static(model: Path, calib_frames: int, ops: tuple[str, ...] = ("MatMul", "Conv"),
+                dataset: str | None = None, root: str | None = None) -> Path:
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    feeds = calibration_crops(model, calib_frames)
+    feeds = calibration_crops(model, calib_frames, dataset=dataset, root=root)
 
     class Reader(CalibrationDataReader):
         def __init__(self) -> None:
@@ -99,7 +124,7 @@ def int8_static(model: Path, calib_frames: int) -> Path:
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model), str(pre))
-        quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=["MatMul"],
+        quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=list(ops),
                         activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, per_channel=True)
     return _finish(_meta(model), out, _ntc(model), "int8-static-qdq")
 
@@ -126,10 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--int8-static", action="store_true")
     ap.add_argument("--fp16", action="store_true")
     ap.add_argument("--calib-frames", type=int, default=200)
+    ap.add_argument("--calib-dataset", help="calibrate static int8 on this dataset's sequences (e.g. otb)")
+    ap.add_argument("--calib-root", help="root of --calib-dataset (e.g. ../shared/data/real/train)")
+    ap.add_argument("--static-ops", default="MatMul,Conv", help="op types static int8 quantizes")
     args = ap.parse_args(argv)
     todo = [f for f in ("int8_dynamic", "int8_static", "fp16") if getattr(args, f)] or ["int8_dynamic", "int8_static", "fp16"]
     for name in todo:
-        out = int8_static(args.model, args.calib_frames) if name == "int8_static" else globals()[name](args.model)
+        out = (int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")), args.calib_dataset,
+                           args.calib_root) if name == "int8_static" else globals()[name](args.model))
         print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0
 
