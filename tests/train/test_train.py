@@ -161,3 +161,19 @@ def test_time_budget_stops_with_a_checkpoint_and_the_next_run_resumes(tmp_path):
     assert read_checkpoint(tmp_path / "last.pt")["step"] > first
     steps = [r["step"] for r in read_log(tmp_path) if r["stage"] == 1]
     assert steps == sorted(steps) and steps[-1] > first
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.toml")),
+                         ids=lambda p: p.name)
+def test_shipped_training_configs_parse(path):
+    cfg = TrainConfig.load(path)
+    assert cfg.steps > 0 and cfg.sources
+    from matrack_rt.config import get_config
+
+    stem = get_config(cfg.model).stem
+    assert bool(cfg.stem_weights) == (stem != "patch")  # a pretrained stem always names its weights
+
+
+def test_edge_real_resumes_from_the_committed_checkpoint_path():
+    cfg = TrainConfig.load(Path(__file__).resolve().parents[2] / "configs" / "edge_real.toml")
+    assert cfg.resume_from == "checkpoints/edge_real.pt" and cfg.time_budget_minutes > 0
