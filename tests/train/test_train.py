@@ -177,3 +177,15 @@ def test_shipped_training_configs_parse(path):
 def test_edge_real_resumes_from_the_committed_checkpoint_path():
     cfg = TrainConfig.load(Path(__file__).resolve().parents[2] / "configs" / "edge_real.toml")
     assert cfg.resume_from == "checkpoints/edge_real.pt" and cfg.time_budget_minutes > 0
+
+
+def test_compact_of_a_finished_run_resumes_with_more_stage1_steps(tmp_path):
+    from matrack_rt.train.trainer import compact_checkpoint
+
+    final = train(tiny_config(tmp_path / "a", steps=6, ntc={"steps": 2}))
+    small = read_checkpoint(compact_checkpoint(final, tmp_path / "small.pt"))
+    assert (small["stage"], small["step"]) == (1, 6)
+    train(tiny_config(tmp_path / "b", steps=9, ntc={"steps": 2}, resume_from=str(tmp_path / "small.pt")))
+    log = read_log(tmp_path / "b")
+    assert [r["step"] for r in log if r["stage"] == 1] == [7, 8, 9]
+    assert [r["step"] for r in log if r["stage"] == 2] == [1, 2]

@@ -156,10 +156,16 @@ def compact_checkpoint(src: str | Path, dst: str | Path) -> Path:
     state (AdamW's moments re-estimate within a few dozen steps). About a quarter of ``last.pt``."""
     ckpt = read_checkpoint(src)
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+    stage, step = ckpt.get("stage", 1), ckpt.get("step", 0)
+    if "stage" not in ckpt and "train_config" in ckpt:
+        # A finished run (final.pt): resuming it means more stage-1 steps from where stage 1 ended
+        # (raise `steps` in the config; the lr schedule follows the new total), then the NTC again.
+        stage, step = 1, int(ckpt.get("stage1_steps", json.loads(ckpt["train_config"]).get("steps", 0)))
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"config": ckpt["config"], "state_dict": state, "stage": ckpt.get("stage", 1),
-                "step": ckpt.get("step", 0)}, dst)
+    tmp = dst.with_name(dst.name + ".tmp")
+    torch.save({"config": ckpt["config"], "state_dict": state, "stage": stage, "step": step}, tmp)
+    tmp.replace(dst)
     return dst
 
 
@@ -368,7 +374,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             save("last.pt", stage=2, step=step, optimizer=opt.state_dict())
             return out / "last.pt", model
     model.eval()
-    save("final.pt", train_config=json.dumps(cfg.to_dict(), default=str))
+    save("final.pt", train_config=json.dumps(cfg.to_dict(), default=str), stage1_steps=cfg.steps)
     if world > 1:
         dist.barrier()
     return out / "final.pt", model
