@@ -125,3 +125,31 @@ def test_auto_threads_and_spin_options(micro_export):
     assert OnnxModel(g1, intra_op_threads=2, spin=False).intra_op_threads == 2
     with pytest.raises(ValueError, match="spin"):
         OnnxModel(g1, spin="no")
+
+
+def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_export, tmp_path, monkeypatch):
+    import json
+    import os
+
+    from matrack_rt import OnnxModel
+    from matrack_rt.calibrate import calibrate, calibration_path
+    from matrack_rt.cli import main
+
+    _, g1 = micro_export
+    model = tmp_path / "m.onnx"
+    shutil.copy(g1, model)
+    shutil.copy(ntc_path_for(str(g1)), ntc_path_for(str(model)))
+    rec = calibrate(model, frames=12)
+    path = calibration_path(model)
+    assert path.name == "m.threads.json" and json.loads(path.read_text())["model_id"] == rec["model_id"]
+    n = min(os.cpu_count() or 1, 4)
+    assert len(rec["fps"]) == 2 * n and rec["intra_op_threads"] in range(1, n + 1)
+    om = OnnxModel(model)
+    assert om.calibrated and (om.intra_op_threads, om.spin) == (rec["intra_op_threads"], rec["spin"])
+    assert OnnxModel(model, intra_op_threads=0).calibrated is False  # an explicit choice wins
+    for change in ({"model_id": "someone-else"}, {"cpu_count": 999}, {"intra_op_threads": "two"}):
+        path.write_text(json.dumps({**rec, **change}))
+        assert not OnnxModel(model).calibrated
+    path.write_text("{ not json")
+    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == 1
+    assert main(["calibrate", str(model), "--frames", "5", "--out", str(tmp_path / "no" / "dir.json")]) == 2

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from .calibrate import read_calibration
 from .errors import ModelFileError, ModelMismatchError
 from .graph_io import (
     FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
@@ -152,19 +153,22 @@ class OnnxModel:
         path: graph 1 (backbone + head). Graph 2 is ``ntc_path`` or, by default, the file beside it
             named ``<name>.ntc.onnx`` for ``<name>.onnx``.
         providers: onnxruntime execution providers; default :func:`default_providers`.
-        intra_op_threads: graph-1 threads; ``None`` (default) = :func:`default_intra_op_threads`
-            (the model's recommendation, else 1 for small graphs), 0 = all cores. The NTC graph
-            (a few MFLOPs) always runs on one thread.
-        spin: let idle intra-op threads spin (onnxruntime's default) or sleep.
+        intra_op_threads: graph-1 threads; ``None`` (default) = this machine's calibration
+            (``matrack-rt calibrate``, a ``<name>.threads.json`` beside the model for this model id
+            and core count), else :func:`default_intra_op_threads` (the model's recommendation,
+            else 1 for small graphs); 0 = all cores. The NTC graph (a few MFLOPs) always runs on
+            one thread.
+        spin: let idle intra-op threads spin (onnxruntime's default) or sleep; ``None`` = the
+            calibration's choice, else spin.
     """
 
     def __init__(self, path: str | os.PathLike, ntc_path: str | os.PathLike | None = None, *,
                  providers: list[str] | None = None, intra_op_threads: int | None = None,
-                 spin: bool = True) -> None:
+                 spin: bool | None = None) -> None:
         if intra_op_threads is not None and (not isinstance(intra_op_threads, int) or intra_op_threads < 0):
             raise ModelMismatchError(f"intra_op_threads must be None or an int >= 0, got {intra_op_threads!r}")
-        if not isinstance(spin, bool):
-            raise ModelMismatchError(f"spin must be True or False, got {spin!r}")
+        if spin is not None and not isinstance(spin, bool):
+            raise ModelMismatchError(f"spin must be None, True or False, got {spin!r}")
         if not isinstance(path, (str, os.PathLike)):
             raise ModelFileError(f"model must be a path to an .onnx file, got {type(path).__name__}")
         self.path = Path(path)
@@ -173,11 +177,20 @@ class OnnxModel:
         unknown = [p for p in self.providers if p not in ort.get_available_providers()]
         if unknown:
             raise ModelMismatchError(f"providers {unknown} not available; this onnxruntime offers {ort.get_available_providers()}")
-        self._g1 = _session(self.path, self.providers, intra_op_threads or 0, spin)
+        self._g1 = _session(self.path, self.providers, intra_op_threads or 0, spin is not False)
+        self.calibrated = False
         if intra_op_threads is None:
-            intra_op_threads = default_intra_op_threads(self._g1.get_modelmeta().custom_metadata_map)
-            if intra_op_threads:  # rebuild with the chosen count (metadata needs a session to read)
-                self._g1 = _session(self.path, self.providers, intra_op_threads, spin)
+            props = self._g1.get_modelmeta().custom_metadata_map
+            calib = read_calibration(self.path, props.get("matrack_rt.model_id", ""))
+            if calib is not None:  # measured on this machine by `matrack-rt calibrate`
+                intra_op_threads, self.calibrated = calib["intra_op_threads"], True
+                spin = calib["spin"] if spin is None else spin
+            else:
+                intra_op_threads = default_intra_op_threads(props)
+            if intra_op_threads or spin is False:  # rebuild with the choice (metadata needs a session to read)
+                self._g1 = _session(self.path, self.providers, intra_op_threads, spin is not False)
+        spin = spin is not False
+        self.spin = spin
         self.intra_op_threads = intra_op_threads
         if not self.ntc_path.is_file():
             raise ModelFileError(
