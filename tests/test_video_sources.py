@@ -99,8 +99,8 @@ def test_folder_with_an_unreadable_image(tmp_path, micro_export, capsys):
 
 
 @pytest.mark.parametrize("target, message", [
-    ("{tmp}/no/such/dir/b.txt", "cannot write boxes file"),
-    ("{tmp}", "cannot write boxes file"),  # a folder
+    ("{tmp}/no/such/dir/b.txt", "does not exist"),
+    ("{tmp}", "it is a folder"),
 ])
 def test_unwritable_output_is_refused_before_tracking(tmp_path, micro_export, capsys, target, message):
     _, g1 = micro_export
@@ -110,6 +110,14 @@ def test_unwritable_output_is_refused_before_tracking(tmp_path, micro_export, ca
     rc = main(["track", str(folder), "--box", "40,50,20,20", "--model", str(g1),
                "--out", target.format(tmp=tmp_path), "--quiet"])
     assert rc == ExitCode.OUTPUT_ERROR and message in capsys.readouterr().err
+
+
+def test_a_bad_source_leaves_an_existing_boxes_file_alone(tmp_path, micro_export):
+    _, g1 = micro_export
+    out = tmp_path / "b.txt"
+    out.write_text("1,2,3,4\n")
+    rc = main(["track", str(tmp_path / "missing.mp4"), "--box", "1,2,3,4", "--model", str(g1), "--out", str(out)])
+    assert rc == ExitCode.USAGE and out.read_text() == "1,2,3,4\n"
 
 
 class FailingFile:

@@ -47,7 +47,7 @@ class FrameList:
 
 
 def cmd_track(args) -> int:
-    from .track_loop import OutputError, open_boxes_file, run_track
+    from .track_loop import OutputError, check_writable, run_track
     from .tracker import Tracker
     from .video import SourceError, open_source
 
@@ -56,7 +56,7 @@ def cmd_track(args) -> int:
                               "station starts tracking)")
     out = Path(args.out) if args.out else None
     if out is not None:  # refuse an unwritable output before opening streams or models
-        open_boxes_file(out).close()
+        check_writable(out)
     tracker = Tracker(args.model, intra_op_threads=args.threads)
     try:
         src = open_source(args.source, True if args.live else None, reconnect_attempts=args.reconnect)

@@ -15,6 +15,7 @@ skipped; 6 finished, but the MAVLink ground station went silent or sends failed;
 from __future__ import annotations
 
 import enum
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -79,6 +80,21 @@ def draw(frame: np.ndarray, box, ok: bool, text: str) -> np.ndarray:
         cv2.rectangle(frame, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 2)
     cv2.putText(frame, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return frame
+
+
+def check_writable(path: Path) -> None:
+    """Refuse an output that cannot be written, without touching an existing file."""
+    if path.is_dir():
+        raise OutputError(f"cannot write boxes file {path}: it is a folder")
+    if path.exists():
+        if not os.access(path, os.W_OK):
+            raise OutputError(f"cannot write boxes file {path}: permission denied")
+        return
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputError(f"cannot write boxes file {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise OutputError(f"cannot write boxes file {path}: folder {parent} is not writable")
 
 
 def open_boxes_file(path: Path | None):
