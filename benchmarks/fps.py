@@ -367,6 +367,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     model = args.model or default_model_path()
+    default_variant = "fp32"
+    for v, suffix in VARIANT_SUFFIX.items():  # the default file is a variant (int8): name the pair's fp32 graph
+        if suffix and model.name.endswith(suffix + ".onnx"):
+            if args.model is None:
+                default_variant = v
+            model = model.with_name(model.name[: -len(suffix + ".onnx")] + ".onnx")
     frames, box, source = load_frames(args)
     threads = [None if t == "default" else int(t) for t in args.threads.split(",")]
     spins = [{"on": True, "off": False}[v] for v in args.spin.split(",")]
@@ -458,8 +464,9 @@ def main(argv: list[str] | None = None) -> int:
 
     ours = [r for r in report["results"] if not r["variant"].startswith("base:")]
     best, base_best = best_of(ours), best_of([r for r in report["results"] if r["variant"].startswith("base:")])
-    default = next((r for r in ours if r["variant"] == "fp32" and r["threads"] == "default" and r.get("spin", True)
-                    and "fps" in r), None)
+    # what Tracker() gets: the default model file's variant, default threads, spin on
+    default = next((r for r in ours if r["variant"] == default_variant and r["threads"] == "default"
+                    and r.get("spin", True) and "fps" in r), None)
     if best:
         pick = lambda r: {k: r[k] for k in ("variant", "model", "threads", "resolved_threads", "spin", "fps", "p50_ms")}  # noqa: E731
         summary = {"best": pick(best), "tracker_default": pick(default) if default else None}

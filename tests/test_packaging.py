@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_shipped_model_loads_and_tracks_a_night_clip():
     path = default_model_path()
-    assert path.name == "matrack_edge.onnx"
+    assert path.name == "matrack_edge.int8.onnx" and (path.parent / "matrack_edge.onnx").is_file()
     t = Tracker()
     seq = make_sequence(EVAL_SEED_BASE + 42, 60, SceneConfig(backgrounds="procedural"))
     t.init(seq.frames[0], seq.boxes[0])
@@ -45,6 +45,7 @@ def test_wheel_carries_the_default_model(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     assert "matrack_rt/_models/matrack_edge.onnx" in names
     assert "matrack_rt/_models/matrack_edge.ntc.onnx" in names
+    assert "matrack_rt/_models/matrack_edge.int8.onnx" in names
     assert not any(re.search(r"\.pt$", n) for n in names)
 
 

@@ -105,11 +105,9 @@ def test_sessions_run_on_random_inputs(micro_export, rng):
 
 @pytest.mark.parametrize("props, expected", [
     ({"matrack_rt.intra_op_threads": "2", "matrack_rt.gflops": "0.9"}, 2),  # the model's own choice wins
-    ({"matrack_rt.gflops": "0.94"}, 1),                                      # edge-sized: one thread
-    ({"matrack_rt.gflops": "142.6"}, 0),                                     # base-sized: all cores
-    ({"matrack_rt.search_size": "128"}, 1),                                  # older exports: by crop size
-    ({"matrack_rt.search_size": "256"}, 0),
-    ({"matrack_rt.intra_op_threads": "many", "matrack_rt.gflops": "0.9"}, 1),  # malformed: ignored
+    ({"matrack_rt.intra_op_threads": "1"}, 1),
+    ({"matrack_rt.gflops": "0.94"}, 0),                                      # else all cores
+    ({"matrack_rt.intra_op_threads": "many", "matrack_rt.gflops": "0.9"}, 0),  # malformed: ignored
 ])
 def test_default_intra_op_threads(props, expected):
     from matrack_rt.session import default_intra_op_threads
@@ -121,7 +119,7 @@ def test_auto_threads_and_spin_options(micro_export):
     from matrack_rt import OnnxModel
 
     _, g1 = micro_export
-    assert OnnxModel(g1).intra_op_threads == 1  # micro is tiny
+    assert OnnxModel(g1).intra_op_threads == 0  # no recommendation, no calibration: all cores
     assert OnnxModel(g1, intra_op_threads=2, spin=False).intra_op_threads == 2
     with pytest.raises(ValueError, match="spin"):
         OnnxModel(g1, spin="no")
@@ -151,5 +149,5 @@ def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_ex
         path.write_text(json.dumps({**rec, **change}))
         assert not OnnxModel(model).calibrated
     path.write_text("{ not json")
-    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == 1
+    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == 0
     assert main(["calibrate", str(model), "--frames", "5", "--out", str(tmp_path / "no" / "dir.json")]) == 2

@@ -89,28 +89,22 @@ def default_providers() -> list[str]:
     return provs + ["CPUExecutionProvider"]
 
 
-# Graphs up to this many GFLOPs per frame run on one intra-op thread by default. Measured with
-# benchmarks/fps.py on the 2-core development machine: the edge graph (~1 GFLOP) is faster end to
-# end on 1 thread than on 2 (two sessions' spinning pools and OpenCV contend for the cores), while
-# base-sized graphs (tens of GFLOPs) gain from every core.
-SMALL_GRAPH_GFLOPS = 3.0
-
-
 def default_intra_op_threads(props: dict[str, str]) -> int:
-    """Threads for graph 1 when the caller did not choose: the model's own recommendation
-    (``matrack_rt.intra_op_threads`` in its metadata, e.g. from a calibration run), else 1 for a
-    small graph and 0 (all cores) for a big one."""
+    """Threads for graph 1 when the caller did not choose and no calibration exists: the model's own
+    recommendation (``matrack_rt.intra_op_threads`` in its metadata), else 0 (all cores).
+
+    Measured with benchmarks/fps.py on the 2-core development machines, the edge tracker was
+    faster on 1 thread on one day's Intel Xeon (the previous session) and on 2 threads on another
+    day's AMD EPYC (this session: 195 vs 134 FPS fp32, 250 vs 191 int8): no rule by graph size
+    holds across machines, so the default stays onnxruntime's and ``matrack-rt calibrate`` measures
+    the machine at hand.
+    """
     if "matrack_rt.intra_op_threads" in props:
         try:
             return max(int(props["matrack_rt.intra_op_threads"]), 0)
         except ValueError:
             pass
-    try:
-        gflops = float(props["matrack_rt.gflops"])
-    except (KeyError, ValueError):
-        # graphs exported before the GFLOPs were recorded: the crop size tells edge from base
-        gflops = 1.0 if int(props.get("matrack_rt.search_size", "256")) <= 160 else 100.0
-    return 1 if gflops <= SMALL_GRAPH_GFLOPS else 0
+    return 0
 
 
 def _session(path: Path, providers: list[str], threads: int, spin: bool = True) -> ort.InferenceSession:
@@ -156,7 +150,7 @@ class OnnxModel:
         intra_op_threads: graph-1 threads; ``None`` (default) = this machine's calibration
             (``matrack-rt calibrate``, a ``<name>.threads.json`` beside the model for this model id
             and core count), else :func:`default_intra_op_threads` (the model's recommendation,
-            else 1 for small graphs); 0 = all cores. The NTC graph (a few MFLOPs) always runs on
+            else all cores); 0 = all cores. The NTC graph (a few MFLOPs) always runs on
             one thread.
         spin: let idle intra-op threads spin (onnxruntime's default) or sleep; ``None`` = the
             calibration's choice, else spin.

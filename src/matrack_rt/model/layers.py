@@ -196,6 +196,12 @@ class NighttimeTemplateCalibrator(nn.Module):
     Interpretation (PCT offset-attention): the paper's V_n - Attn has mismatched row counts
     (256 vs 64); the offset is taken on the query side, P_v(f_Zdf) - Attn. s_c = sigmoid(MLP of
     the token mean of f_O).
+
+    Interpretation of InsNorm: each token is an instance, normalized over its channels. Normalizing
+    each channel over the tokens instead (InstanceNorm1d on (B, C, N)) makes every channel zero-mean
+    and unit-variance across tokens, so ReLU-then-token-mean is ~0.4 whatever the input: measured on
+    the trained edge model, s_c stayed at 0.60 +- 0.01 on good and drifting templates alike and
+    the NTC stage did not learn (BCE stuck at ln 2).
     """
 
     def __init__(self, dim: int, ntc_dim: int) -> None:
@@ -205,7 +211,7 @@ class NighttimeTemplateCalibrator(nn.Module):
         self.k = nn.Linear(dim, ntc_dim)
         self.v = nn.Linear(dim, ntc_dim)
         self.linear = nn.Linear(ntc_dim, ntc_dim)
-        self.norm = nn.InstanceNorm1d(ntc_dim, affine=True)
+        self.norm = nn.LayerNorm(ntc_dim)  # per token, over channels (same weight/bias shapes as before)
         self.mlp = Mlp(ntc_dim, ntc_dim, 1)
 
     def forward(self, search_tokens: torch.Tensor, dynamic_tokens: torch.Tensor) -> torch.Tensor:
@@ -213,8 +219,7 @@ class NighttimeTemplateCalibrator(nn.Module):
         k, v = self.k(search_tokens), self.v(search_tokens)
         attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1) @ v
         offset = self.v(dynamic_tokens) - attn
-        f_o = self.linear(offset).transpose(1, 2)  # B, C, N: instance norm over tokens
-        f_o = torch.relu(self.norm(f_o)).mean(dim=2)
+        f_o = torch.relu(self.norm(self.linear(offset))).mean(dim=1)  # B, N, C -> B, C
         return torch.sigmoid(self.mlp(f_o))  # B, 1
 
 
