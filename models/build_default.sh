@@ -11,7 +11,8 @@ matrack-rt fetch-weights mobilenet_v2
 [ -d data/extra ] || matrack-rt fetch-data data/extra --sequences ../shared/data/real/train
 
 # 1. train in stages: each invocation stops cleanly after `time_budget_minutes` and the next one
-#    resumes (runs/edge_real/last.pt, or on a fresh machine the committed checkpoints/edge_real.pt)
+#    resumes (runs/edge_real/last.pt, or on a fresh machine the committed checkpoints/edge_real.pt;
+#    set resume_from = "" to train from ImageNet weights alone, as the first stage did)
 until [ -f runs/edge_real/final.pt ]; do python -m matrack_rt.train configs/edge_real.toml; done
 
 # 2. export; the lost threshold is chosen on dev/ (the validation set: never trained on), then the
@@ -23,6 +24,7 @@ thr=$(python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
 python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr"
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
+python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
 python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_real.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
@@ -51,6 +53,8 @@ mkdir -p runs/prev_model
 for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
   git show "$prev:models/$f" > "runs/prev_model/$f"
 done
-python benchmarks/fps.py --peer-nanotrack ../shared/peers/nanotrack_v2 --baseline-model runs/prev_model/matrack_edge.onnx \
-  --threads default,1,2 --variants fp32,int8 --json benchmarks/results/fps_cpu_edge_real.json
-python benchmarks/soak.py --json benchmarks/results/soak_cpu.json
+python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
+  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8,int8s \
+  --backends openvino,openvino-bf16,opencv --profile --json benchmarks/results/fps_cpu_edge_real.json
+python benchmarks/soak.py --model models/matrack_edge.onnx --json benchmarks/results/soak_cpu.json
+rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx   # measured slower: not shipped
