@@ -30,8 +30,8 @@ def _pair_metadata(path: Path, ntc_path: Path) -> ModelMetadata:
     for p in (path, ntc_path):
         if not p.is_file():
             raise ModelFileError(f"model file not found: {p}")
-    meta = ModelMetadata.from_props({k: v for k, v in read_metadata(path).items()}, str(path))
-    meta2 = ModelMetadata.from_props({k: v for k, v in read_metadata(ntc_path).items()}, str(ntc_path))
+    meta = ModelMetadata.from_props(read_metadata(path), str(path))
+    meta2 = ModelMetadata.from_props(read_metadata(ntc_path), str(ntc_path))
     if meta.role != ROLE_BACKBONE or meta2.role != ROLE_NTC:
         raise ModelMismatchError(f"graph roles are {meta.role!r} and {meta2.role!r}; expected "
                                  f"{ROLE_BACKBONE!r} ({path.name}) and {ROLE_NTC!r} ({ntc_path.name})")

@@ -1,5 +1,5 @@
 """``matrack-rt``: one command, with subcommands demo, track, info, eval, report, synth, darken,
-fetch-weights, fetch-data and train."""
+calibrate, fetch-weights, fetch-data and train."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ class FrameList:
 
 
 def cmd_track(args) -> int:
-    from .track_loop import OutputError, check_writable, run_track
+    from .track_loop import check_writable, run_track
     from .tracker import Tracker
     from .video import SourceError, open_source
 
@@ -68,11 +68,9 @@ def cmd_track(args) -> int:
 
         link = CameraTrackingLink(args.mavlink, system_id=args.mavlink_system, point_size=args.point_size,
                                   silence_timeout_s=args.mavlink_timeout)
-    try:
+    try:  # run_track turns output and source failures into exit codes
         summary = run_track(tracker, src, args.box, out, Path(args.video) if args.video else None,
                             not args.quiet, link, args.max_frames)
-    except OutputError as exc:  # pragma: no cover - run_track turns these into exit codes
-        raise MATrackErrorCLI(str(exc)) from exc
     finally:
         if link is not None:
             link.close()

@@ -119,7 +119,9 @@ class LiveSource:
                  max_backoff_s: float = 8.0, read_timeout_s: float = 5.0, opener=_open_capture) -> None:
         self.source = source
         self.reconnect_attempts, self.backoff_s, self.max_backoff_s = reconnect_attempts, backoff_s, max_backoff_s
-        self.read_timeout_s = read_timeout_s
+        # the longest a consumer waits for a frame: every read timing out plus every back-off
+        self._max_wait_s = read_timeout_s * (reconnect_attempts + 1) + sum(
+            min(backoff_s * 2 ** a, max_backoff_s) for a in range(reconnect_attempts))
         self._opener = opener
         cap = opener(source)
         if not cap.isOpened():
@@ -180,8 +182,7 @@ class LiveSource:
         try:
             while True:
                 with self._lock:
-                    deadline = time.monotonic() + self.read_timeout_s * (self.reconnect_attempts + 1) + \
-                        sum(min(self.backoff_s * 2 ** a, self.max_backoff_s) for a in range(self.reconnect_attempts))
+                    deadline = time.monotonic() + self._max_wait_s
                     while self._latest is None and self._error is None:
                         if not self._lock.wait(timeout=0.1) and time.monotonic() > deadline:
                             raise SourceError(f"stream {self.source!r}: no frame for too long")

@@ -55,7 +55,7 @@ def test_metadata_and_shared_model_id(edge_export):
     for key, value in (("config_name", "edge"), ("search_size", "128"), ("template_size", "64"),
                        ("output_stride", "16"), ("update_low", "0.5"), ("update_high", "1.0")):
         assert p1[f"matrack_rt.{key}"] == value
-    # the graphs name their stem and its pretrained weights; the GFLOPs pick the runtime's threads
+    # the graphs name their stem and its pretrained weights, and their cost
     assert p1["matrack_rt.stem"].startswith("mobilenet_v2: torchvision MobileNetV2, ImageNet-1k")
     assert "sha256 b03531047ffacf1e" in p1["matrack_rt.stem"]
     assert 0.5 < float(p1["matrack_rt.gflops"]) < 1.5

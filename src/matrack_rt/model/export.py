@@ -103,7 +103,7 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
     mid = model_id(model)
     from .matrack import count_flops
 
-    gflops = f"{count_flops(model) / 1e9:.3f}"  # graph 1 + NTC; the runtime picks its thread default by it
+    gflops = f"{count_flops(model) / 1e9:.3f}"  # graph 1 + NTC, for `matrack-rt info` and the docs
     ins = model.example_inputs(generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         args1 = tuple(ins[k] for k in GRAPH1_INPUTS)

@@ -25,13 +25,13 @@ import cv2
 import numpy as np
 
 from ..errors import DatasetError
+from ..video import IMAGE_SUFFIXES
 
 PACKAGES = {
     "tuxpaint-stamps-default": "GPL-2.0 (Tux Paint stamps)",
     "opencv-doc": "OpenCV sample data (Apache-2.0 / BSD)",
 }
 STAMP_MAX_SIDE = 200
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
 
 
 def is_photographic_cutout(rgba: np.ndarray) -> bool:
