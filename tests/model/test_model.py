@@ -6,7 +6,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from conftest import MICRO  # noqa: E402
-from matrack_rt.config import get_config  # noqa: E402
+from matrack_rt.config import MATrackConfig, get_config  # noqa: E402
 from matrack_rt.errors import ModelFileError  # noqa: E402
 from matrack_rt.graph_io import GRAPH1_OUTPUTS, GRAPH2_OUTPUTS  # noqa: E402
 from matrack_rt.model import build_model, count_parameters, load_checkpoint, save_checkpoint  # noqa: E402
@@ -39,41 +39,107 @@ def test_base_has_707_tokens_and_about_100m_parameters():
     assert 90e6 < count_parameters(model) < 105e6  # DESIGN: an OTETrack-style ViT-B lands near 90-100M
 
 
-def _with_xo_perturbed(model, seed, scale):
-    """Random tokens, and a copy whose O-patch search tokens (x_o) differ."""
-    tokens = _tokens(model, seed)
-    changed = tokens.clone()
-    a, b = model.config.layout.span("x_o")
-    changed[:, a:b] += scale * torch.randn(1, b - a, tokens.shape[-1])
-    return tokens, changed, (a, b)
-
-
-def test_single_block_keeps_search_groups_apart():
-    """Even block: x attends to {x, z_s, z_d} only, so changing x_o leaves x's outputs unchanged."""
-    model = build_model(MICRO, seed=1).eval()
+def _reference_features(model, template_static, template_dynamic, search):
+    """The backbone written the plain way (DESIGN.md section 2), the oracle for the fast one:
+    canonical token order [x, x_o, z_s, z_d, z_so, z_do], six separate MHB cross-attentions,
+    per-group attention by gathering each group's spans, every block on every token."""
     lay = model.config.layout
-    tokens, changed, (a, b) = _with_xo_perturbed(model, 0, 1.0)
-    even, odd = model._groups
-    for groups in (even, odd):
-        block = model.blocks[0]
-        y0, y1 = block(tokens, groups), block(changed, groups)
-        xs, xe = lay.span("x")
-        torch.testing.assert_close(y0[:, xs:xe], y1[:, xs:xe], rtol=0, atol=0)  # no path at all: bit-equal
-        assert (y0[:, a:b] - y1[:, a:b]).abs().max() > 1e-3  # x_o itself did change
+    pe, mhb = model.patch_embed, model.mhb
+    x, x_o = pe(model.preprocess(search))
+    z_s, z_so = pe(model.preprocess(template_static))
+    z_d, z_do = pe(model.preprocess(template_dynamic))
+    x, x_o = x + model.pos_search, x_o + model.pos_search_o
+    z_s, z_d = z_s + model.pos_template, z_d + model.pos_template
+    z_so, z_do = z_so + model.pos_template_o, z_do + model.pos_template_o
+    tf, sa = mhb.template_fusion, mhb.search_alignment
+    f_z = torch.cat([tf(z_s, z_d), tf(z_d, z_s)], dim=1)
+    f_zo = torch.cat([tf(z_so, z_do), tf(z_do, z_so)], dim=1)
+    tokens = torch.cat([sa(x, f_z), sa(x_o, f_zo), f_z, f_zo], dim=1)
+    sp = {g: lay.span(g) for g in ("x", "x_o", "z_s", "z_d", "z_so", "z_do")}
+    z, zo = (sp["z_s"][0], sp["z_d"][1]), (sp["z_so"][0], sp["z_do"][1])
+    parities = (((sp["x"], z), (sp["x_o"], zo)), ((sp["x"], zo), (sp["x_o"], z)))
+    for i, block in enumerate(model.blocks):
+        attn, h = block.attn, block.attn.heads
+        y = block.norm1(tokens)
+        b, n, c = y.shape
+        q, k, v = attn.qkv(y).reshape(b, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
+        local = attn.aktg.local(y.reshape(b, n, h, c // h).transpose(1, 2))
+        out = torch.zeros(b, h, n, c // h)
+        for spans in parities[i % 2]:
+            idx = torch.cat([torch.arange(a, e) for a, e in spans])
+            gate = attn.aktg(local[:, :, idx])
+            a_ = torch.softmax(q[:, :, idx] @ k[:, :, idx].transpose(-1, -2) * attn.scale, dim=-1)
+            out[:, :, idx] = (a_ * gate.unsqueeze(2) + a_) @ v[:, :, idx]
+        tokens = tokens + attn.proj(out.transpose(1, 2).reshape(b, n, c))
+        tokens = tokens + block.mlp(block.norm2(tokens))
+    tokens = model.norm(tokens)
+    return tokens[:, slice(*sp["x"])], tokens[:, slice(*sp["z_d"])]
+
+
+@pytest.mark.parametrize("depth", [1, 2, 3])  # the last block even or odd: both row selections
+def test_backbone_equals_plain_reference(depth):
+    """Contiguous group order, batched MHB and the pruned last block change no number."""
+    cfg = MATrackConfig(**{**MICRO.to_dict(), "depth": depth})
+    model = build_model(cfg, seed=depth).eval()
+    inp = model.example_inputs(batch=2, generator=torch.Generator().manual_seed(depth))
+    with torch.no_grad():
+        got = model.forward_features(**inp)
+        want = _reference_features(model, **inp)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+
+
+def test_single_block_keeps_its_two_groups_apart():
+    """Tokens of group 2 never reach group 1's outputs within one block: bit-equal, no path at all."""
+    model = build_model(MICRO, seed=1).eval()
+    tokens = _tokens(model, 0)
+    split = 30
+    changed = tokens.clone()
+    changed[:, split:] += torch.randn(1, tokens.shape[1] - split, tokens.shape[2])
+    block = model.blocks[0]
+    with torch.no_grad():
+        y0, y1 = block(tokens, split), block(changed, split)
+    torch.testing.assert_close(y0[:, :split], y1[:, :split], rtol=0, atol=0)
+    assert (y0[:, split:] - y1[:, split:]).abs().max() > 1e-3
+
+
+def test_block_rows_are_the_full_blocks_rows():
+    model = build_model(MICRO, seed=2).eval()
+    tokens = _tokens(model, 3)
+    split, n = 30, tokens.shape[1]
+    block = model.blocks[0]
+    with torch.no_grad():
+        full = block(tokens, split)
+        for rows in (((4, 20), (40, n)), ((0, split), None), (None, (split, split + 5))):
+            want = torch.cat([full[:, a:b] for a, b in (r for r in rows if r is not None)], dim=1)
+            torch.testing.assert_close(block(tokens, split, rows), want, rtol=1e-5, atol=1e-6)
 
 
 def test_two_consecutive_blocks_connect_search_groups_through_templates():
+    """x_o reaches x's outputs after two blocks (through the templates), not after one."""
     model = build_model(MICRO, seed=1).eval()
-    lay = model.config.layout
-    tokens, changed, _ = _with_xo_perturbed(model, 1, 10.0)
-    even, odd = model._groups
+    inp = model.example_inputs(generator=torch.Generator().manual_seed(1))
+    # the same weights with only the first block, and a hook that perturbs the MHB's x_o output
+    one = build_model(MATrackConfig(**{**MICRO.to_dict(), "depth": 1}), seed=1).eval()
+    one.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("blocks.1.")})
 
-    def two(t):
-        return model.blocks[1](model.blocks[0](t, even), odd)
+    def x_out(m, bump):
+        def hook(_mod, _inp, out):
+            if not bump:
+                return out
+            x, x_o, z, z_o = out
+            return x, x_o + 10.0 * torch.randn_like(x_o), z, z_o
 
-    xs, xe = lay.span("x")
-    diff = (two(tokens)[:, xs:xe] - two(changed)[:, xs:xe]).abs().max()
-    assert diff > 1e-6  # an unconnected path is bit-equal (see the single-block test)
+        handle = m.mhb.register_forward_hook(hook)
+        try:
+            torch.manual_seed(0)
+            with torch.no_grad():
+                return m.forward_features(**inp)[0]
+        finally:
+            handle.remove()
+
+    assert (x_out(one, False) - x_out(one, True)).abs().max() == 0  # one block: no path from x_o to x
+    assert (x_out(model, False) - x_out(model, True)).abs().max() > 1e-6  # two blocks: connected
 
 
 def test_aktg_map_in_unit_interval_deterministic_in_eval_noisy_in_training():
@@ -95,7 +161,7 @@ def test_attention_correction_equals_naive_formula():
     n = 10
     x = torch.randn(1, n, 16)
     spans = (((0, 6),), ((6, 10),))
-    out = attn(x, spans)
+    out = attn(x, 6)
     h, d = 2, 8
     q, k, v = attn.qkv(x).reshape(1, n, 3, h, d).permute(2, 0, 3, 1, 4)
     local = attn.aktg.local(x.reshape(1, n, h, d).transpose(1, 2))
@@ -156,3 +222,33 @@ def test_import_matrack_rt_does_not_import_torch():
     code = "import sys, matrack_rt; from matrack_rt import Tracker; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_aktg_eval_map_is_the_softmax_keep_probability():
+    """Eval computes softmax(logits)[0] as sigmoid(l0 - l1): the same numbers."""
+    gate = AdaptiveKeyTokenGate(head_dim=8, hidden=8).eval()
+    local = torch.randn(2, 3, 11, 8)
+    glob = local.mean(dim=2, keepdim=True).expand_as(local)
+    alpha = torch.sigmoid(gate.gate(torch.cat([local, glob], dim=-1)))
+    want = torch.softmax(gate.classifier(alpha * local + (1 - alpha) * glob), dim=-1)[..., 0]
+    with torch.no_grad():
+        torch.testing.assert_close(gate(local), want, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(gate(local, glob), want, rtol=1e-5, atol=1e-6)
+
+
+def test_fused_eval_head_equals_three_branches():
+    model = build_model(MICRO, seed=6)
+    head = model.head
+    for m in head.modules():  # non-trivial BatchNorm statistics, so folding is exercised
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.5, 2)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.5, 0.5)
+    head.eval()
+    feat = torch.randn(2, MICRO.embed_dim, MICRO.feat_size, MICRO.feat_size)
+    with torch.no_grad():
+        score, size, offset = head(feat)
+        want = head.score(feat), torch.sigmoid(head.size(feat)), head.offset(feat)
+    for g, w in zip((score, size, offset), want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)

@@ -130,9 +130,24 @@ def test_compact_checkpoint_resumes_in_a_new_folder(tmp_path):
     assert "optimizer" not in ck and ck["step"] == 10
     assert all(v.dtype == torch.float16 for v in ck["state_dict"].values() if v.is_floating_point())
     assert small.stat().st_size < (tmp_path / "a" / "last.pt").stat().st_size
-    cfg2 = tiny_config(tmp_path / "b", steps=12, ntc={"steps": 0}, resume_from=str(small))
+    cfg2 = tiny_config(tmp_path / "b", steps=12, ntc={"steps": 0}, resume_from=str(small), warmup_steps=4,
+                       lr_drop_fraction=1.0)
     train(cfg2)
-    assert [r["step"] for r in read_log(tmp_path / "b")] == [11, 12]
+    log = read_log(tmp_path / "b")
+    assert [r["step"] for r in log] == [11, 12]
+    # no optimizer state in a compact checkpoint: the lr warms up again from the resume step
+    assert [r["lr"] for r in log] == pytest.approx([1e-3 / 4, 2e-3 / 4])
+
+
+@pytest.mark.parametrize("step, warm_from, expected", [
+    (0, 0, 0.25), (3, 0, 1.0), (10, 0, 1.0),          # fresh run: warm-up over the first 4 steps
+    (10, 10, 0.25), (12, 10, 0.75), (14, 10, 1.0),    # resumed without optimizer state at step 10
+    (80, 0, 0.1), (80, 79, 0.1 * 0.5),                # after the drop at 0.8 x 100, warm-up on top
+])
+def test_lr_schedule(step, warm_from, expected):
+    from matrack_rt.train.trainer import _lr_at
+
+    assert _lr_at(1.0, step, 100, 4, 0.8, 0.1, warm_from) == pytest.approx(expected)
 
 
 def test_stem_weights_need_a_pretrained_stem(tmp_path):

@@ -11,6 +11,24 @@ import torch.nn.functional as F
 from torch import nn
 
 Span = tuple[int, int]
+# Additive attention bias for a key outside the query's group: finite so fp16/bf16 engines keep it
+# (no -inf arithmetic), large enough that exp() underflows to exactly 0 in every float format.
+MASKED = -1.0e4
+
+
+def group_bias(query_groups: tuple[tuple[Span, ...], ...], key_groups: tuple[tuple[Span, ...], ...],
+               nq: int, nk: int) -> torch.Tensor:
+    """(nq, nk) additive bias: 0 where query group i meets key group i, ``MASKED`` elsewhere.
+
+    Used by the MHB to run several small query/context pairs as one masked attention (fewer graph
+    nodes for the same numbers). Masked keys get weight exactly 0."""
+    bias = torch.full((nq, nk), MASKED)
+    for qs, ks in zip(query_groups, key_groups, strict=True):
+        for qa, qb in qs:
+            for ka, kb in ks:
+                bias[qa:qb, ka:kb] = 0.0
+    return bias
+
 
 
 class Mlp(nn.Module):
@@ -51,11 +69,13 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, query: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    def forward(self, query: torch.Tensor, context: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        """``bias`` (Nq, Nk), from ``group_bias``: several independent query/context pairs in one call."""
         q = _split_heads(self.q(self.norm_q(query)), self.heads)
         k, v = self.kv(self.norm_kv(context)).chunk(2, dim=-1)
         k, v = _split_heads(k, self.heads), _split_heads(v, self.heads)
-        attn = torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1)
+        scores = (q @ k.transpose(-2, -1)) * self.scale
+        attn = torch.softmax(scores if bias is None else scores + bias, dim=-1)
         return query + self.proj(_merge_heads(attn @ v))
 
 
@@ -64,23 +84,33 @@ class MultiscaleHierarchyBlender(nn.Module):
 
     Interpretation: one CA module for the four template fusions (Zs<-Zd, Zd<-Zs, Zso<-Zdo,
     Zdo<-Zso) and one for the two search alignments (X<-Z, Xo<-Zo); the paper writes a single
-    Phi_CA for all of them. The output keeps the 707-token order [x, x_o, z_s, z_d, z_so, z_do].
+    Phi_CA for all of them. The four fusions run as one masked call on the 4 template groups, the two alignments as another
+    (``group_bias``): the same numbers as six separate calls, with far fewer graph nodes.
     """
 
-    def __init__(self, dim: int, heads: int) -> None:
+    def __init__(self, dim: int, heads: int, sizes: tuple[int, int, int, int, int, int]) -> None:
         super().__init__()
         self.template_fusion = CrossAttention(dim, heads)
         self.search_alignment = CrossAttention(dim, heads)
+        n_x, n_xo, n_z, _, n_zo, _ = sizes
+        # template tokens [z_s, z_d, z_so, z_do]: each group attends to its partner
+        zs, zd = (0, n_z), (n_z, 2 * n_z)
+        zso, zdo = (2 * n_z, 2 * n_z + n_zo), (2 * n_z + n_zo, 2 * n_z + 2 * n_zo)
+        n_t = 2 * n_z + 2 * n_zo
+        self.register_buffer("fusion_bias", group_bias(((zs,), (zd,), (zso,), (zdo,)),
+                                                       ((zd,), (zs,), (zdo,), (zso,)), n_t, n_t), persistent=False)
+        # search tokens [x, x_o] against [f_z, f_zo]
+        self.register_buffer("alignment_bias", group_bias((((0, n_x),), ((n_x, n_x + n_xo),)),
+                                                          (((0, 2 * n_z),), ((2 * n_z, n_t),)), n_x + n_xo, n_t),
+                             persistent=False)
 
-    def forward(self, x, x_o, z_s, z_d, z_so, z_do) -> torch.Tensor:
-        tf = self.template_fusion
-        z_s2, z_d2 = tf(z_s, z_d), tf(z_d, z_s)
-        z_so2, z_do2 = tf(z_so, z_do), tf(z_do, z_so)
-        f_z = torch.cat([z_s2, z_d2], dim=1)
-        f_zo = torch.cat([z_so2, z_do2], dim=1)
-        f_r = self.search_alignment(x, f_z)
-        f_ro = self.search_alignment(x_o, f_zo)
-        return torch.cat([f_r, f_ro, f_z, f_zo], dim=1)
+    def forward(self, x, x_o, z_s, z_d, z_so, z_do) -> tuple[torch.Tensor, ...]:
+        """Returns (F_R, F_Ro, F_Z, F_Zo); F_Z = [Z_s', Z_d'] and F_Zo = [Z_so', Z_do'] (eq. 1-3)."""
+        z = torch.cat([z_s, z_d, z_so, z_do], dim=1)
+        f_z = self.template_fusion(z, z, self.fusion_bias)  # [z_s2, z_d2, z_so2, z_do2]
+        f_r = self.search_alignment(torch.cat([x, x_o], dim=1), f_z, self.alignment_bias)
+        n_x, n_z = x.shape[1], 2 * z_s.shape[1]
+        return f_r[:, :n_x], f_r[:, n_x:], f_z[:, :n_z], f_z[:, n_z:]
 
 
 class AdaptiveKeyTokenGate(nn.Module):
@@ -100,21 +130,20 @@ class AdaptiveKeyTokenGate(nn.Module):
         self.gate = Mlp(2 * head_dim, hidden, head_dim)
         self.classifier = Mlp(head_dim, hidden, 2)
 
-    def forward(self, local: torch.Tensor) -> torch.Tensor:
-        """``local`` = self.local(f_i) for one group's tokens, shape (B, h, N, d) -> M (B, h, N)."""
-        glob = local.mean(dim=2, keepdim=True).expand_as(local)
+    def forward(self, local: torch.Tensor, glob: torch.Tensor | None = None) -> torch.Tensor:
+        """``local`` = self.local(f_i), shape (B, h, N, d) -> M (B, h, N). ``glob``: each token's
+        group mean of ``local``, same shape; None: all N tokens are one group."""
+        if glob is None:
+            glob = local.mean(dim=2, keepdim=True).expand_as(local)
         alpha = torch.sigmoid(self.gate(torch.cat([local, glob], dim=-1)))
-        fused = alpha * local + (1.0 - alpha) * glob
-        logits = self.classifier(fused)
+        fused = glob + alpha * (local - glob)  # = alpha * local + (1 - alpha) * glob
         if self.training:
-            probs = F.gumbel_softmax(logits, tau=self.tau, hard=False, dim=-1)
-        else:
-            probs = torch.softmax(logits, dim=-1)
-        return probs[..., 0]  # the "keep" class
-
-
-def _gather(t: torch.Tensor, spans: tuple[Span, ...]) -> torch.Tensor:
-    return torch.cat([t[:, :, a:b] for a, b in spans], dim=2)
+            logits = self.classifier(fused)
+            return F.gumbel_softmax(logits, tau=self.tau, hard=False, dim=-1)[..., 0]  # the "keep" class
+        # softmax([l0, l1])[0] = sigmoid(l0 - l1): one output column instead of Softmax + Gather
+        fc2 = self.classifier.fc2
+        hidden = self.classifier.act(self.classifier.fc1(fused))
+        return torch.sigmoid(F.linear(hidden, fc2.weight[:1] - fc2.weight[1:], fc2.bias[:1] - fc2.bias[1:]))[..., 0]
 
 
 class GroupedGatedAttention(nn.Module):
@@ -122,6 +151,9 @@ class GroupedGatedAttention(nn.Module):
     token group (no masks), each corrected by the AKTG: AC = (A * M + A) V, M on the key axis.
 
     The correction is applied literally: rows of A(1 + M) are not renormalized (DESIGN.md sec. 2).
+    The caller orders the tokens so that the two groups are contiguous, ``[0, split)`` and
+    ``[split, N)`` (``MATrack`` rotates the token order between blocks): one Split per tensor instead
+    of a Slice/Concat chain per group in the exported graph.
     """
 
     def __init__(self, dim: int, heads: int, aktg_hidden: int, tau: float) -> None:
@@ -132,22 +164,27 @@ class GroupedGatedAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.aktg = AdaptiveKeyTokenGate(dim // heads, aktg_hidden, tau)
 
-    def forward(self, x: torch.Tensor, groups: tuple[tuple[Span, ...], ...]) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, split: int, rows: tuple[Span | None, Span | None] | None = None) -> torch.Tensor:
+        """``rows``: the query rows wanted, one span (global token indices) or None (no rows) per
+        group; None: all rows. Keys, values and the AKTG map always cover the whole group, so the
+        rows that are kept are exact."""
         b, n, c = x.shape
+        sizes = (split, n - split)
         q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
         local = self.aktg.local(_split_heads(x, self.heads))
-        pieces: list[tuple[int, torch.Tensor]] = []
-        for spans in groups:
-            qg, kg, vg = _gather(q, spans), _gather(k, spans), _gather(v, spans)
-            gate = self.aktg(_gather(local, spans))  # B, h, Ng
+        glob = torch.cat([g.mean(dim=2, keepdim=True).expand_as(g) for g in local.split(sizes, dim=2)], dim=2)
+        gate = self.aktg(local, glob)  # B, h, N: each key's keep weight, AKTG means taken per group
+        outs = []
+        for i, (qg, kg, vg, mg) in enumerate(zip(q.split(sizes, dim=2), k.split(sizes, dim=2),
+                                                 v.split(sizes, dim=2), gate.split(sizes, dim=2))):
+            if rows is not None:
+                if rows[i] is None:
+                    continue
+                offset = 0 if i == 0 else split
+                qg = qg[:, :, rows[i][0] - offset:rows[i][1] - offset]
             attn = torch.softmax((qg @ kg.transpose(-2, -1)) * self.scale, dim=-1)
-            out = (attn * gate.unsqueeze(2) + attn) @ vg
-            start = 0
-            for a, bnd in spans:
-                pieces.append((a, out[:, :, start:start + bnd - a]))
-                start += bnd - a
-        pieces.sort(key=lambda p: p[0])
-        return self.proj(_merge_heads(torch.cat([p for _, p in pieces], dim=2)))
+            outs.append((attn * mg.unsqueeze(2) + attn) @ vg)
+        return self.proj(_merge_heads(torch.cat(outs, dim=2)))
 
 
 class OViTBlock(nn.Module):
@@ -158,8 +195,15 @@ class OViTBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: torch.Tensor, groups: tuple[tuple[Span, ...], ...]) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x), groups)
+    def forward(self, x: torch.Tensor, split: int, rows: tuple[Span | None, Span | None] | None = None) -> torch.Tensor:
+        """Tokens with the two attention groups at ``[0, split)`` and ``[split, N)``. With ``rows``
+        (a span or None per group), only those tokens come out, in that order: the last block
+        computes just the tokens the head and the NTC read."""
+        out = self.attn(self.norm1(x), split, rows)
+        if rows is not None:
+            kept = [x[:, r[0]:r[1]] for r in rows if r is not None]
+            x = kept[0] if len(kept) == 1 else torch.cat(kept, dim=1)
+        x = x + out
         return x + self.mlp(self.norm2(x))
 
 
@@ -171,7 +215,11 @@ def _conv_bn_relu(c_in: int, c_out: int) -> nn.Sequential:
 
 class CenterHead(nn.Module):
     """OSTrack-style center head: three branches of 4 x Conv-BN-ReLU, then a 1x1 conv to
-    score (1), size (2) and offset (2). Returns score logits, sigmoid size and raw offset."""
+    score (1), size (2) and offset (2). Returns score logits, sigmoid size and raw offset.
+
+    In eval (and so in every export) the three branches run as one stack of grouped convolutions:
+    the first layers' weights concatenated, later layers with groups=3, BatchNorm folded into the
+    weights: the same numbers as three separate branches, in 5 graph nodes instead of 15."""
 
     def __init__(self, dim: int, channels: tuple[int, int, int, int]) -> None:
         super().__init__()
@@ -186,7 +234,27 @@ class CenterHead(nn.Module):
         self.offset = branch(2)
 
     def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return self.score(feat), torch.sigmoid(self.size(feat)), self.offset(feat)
+        if self.training:
+            return self.score(feat), torch.sigmoid(self.size(feat)), self.offset(feat)
+        branches = (self.score, self.size, self.offset)
+        x = feat
+        for i in range(4):
+            weights, biases = zip(*(_folded_conv_bn(b[i][0], b[i][1]) for b in branches))
+            # layer 0 reads the shared input (a dense conv); later layers read their own third
+            x = torch.relu(F.conv2d(x, torch.cat(weights), torch.cat(biases), padding=1, groups=1 if i == 0 else 3))
+        # final 1x1 convs (1, 2, 2 outputs): a block-diagonal 1x1 conv, outputs split afterwards
+        finals = [b[4] for b in branches]
+        c = finals[0].in_channels
+        w = torch.zeros(5, 3 * c, 1, 1, dtype=x.dtype, device=x.device)
+        w[0:1, :c], w[1:3, c:2 * c], w[3:5, 2 * c:] = finals[0].weight, finals[1].weight, finals[2].weight
+        out = F.conv2d(x, w, torch.cat([f.bias for f in finals]))
+        return out[:, 0:1], torch.sigmoid(out[:, 1:3]), out[:, 3:5]
+
+
+def _folded_conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Conv (no bias) followed by eval-mode BatchNorm, as one conv's weight and bias."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    return conv.weight * scale.view(-1, 1, 1, 1), bn.bias - bn.running_mean * scale
 
 
 class NighttimeTemplateCalibrator(nn.Module):

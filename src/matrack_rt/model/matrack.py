@@ -37,7 +37,7 @@ class MATrack(nn.Module):
         self.pos_search_o = nn.Parameter(torch.zeros(1, lay.search_o, c))
         self.pos_template = nn.Parameter(torch.zeros(1, lay.template, c))
         self.pos_template_o = nn.Parameter(torch.zeros(1, lay.template_o, c))
-        self.mhb = MultiscaleHierarchyBlender(c, config.mhb_heads)
+        self.mhb = MultiscaleHierarchyBlender(c, config.mhb_heads, lay.sizes)
         self.blocks = nn.ModuleList(
             OViTBlock(c, config.num_heads, config.mlp_ratio, config.aktg_hidden, config.gumbel_tau)
             for _ in range(config.depth)
@@ -49,7 +49,6 @@ class MATrack(nn.Module):
         mean, std = torch.tensor(config.mean), torch.tensor(config.std)
         self.register_buffer("pixel_scale", (1.0 / (255.0 * std)).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_shift", (-mean / std).view(1, 3, 1, 1), persistent=False)
-        self._groups = self._attention_groups()
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -59,15 +58,29 @@ class MATrack(nn.Module):
         # Score prior: start the centre map near 0.01 (as detection heads do) so early CE is stable.
         nn.init.constant_(self.head.score[-1].bias, -4.6)
 
-    def _attention_groups(self):
-        """Even blocks: {x, z_s, z_d} | {x_o, z_so, z_do}; odd: {x, z_so, z_do} | {x_o, z_s, z_d}."""
+    # Token order inside the blocks. Attention runs per group, so the order of tokens is free; it is
+    # chosen so that each block's two groups are contiguous (one Split, no gather/scatter):
+    #   even blocks [z, x, z_o, x_o] -> {x, z_s, z_d} | {x_o, z_so, z_do}
+    #   odd blocks  [x, z_o, x_o, z] -> {x, z_so, z_do} | {x_o, z_s, z_d}
+    # (z = [z_s, z_d], z_o = [z_so, z_do]); rotating the sequence by |z| switches between them.
+    def block_order(self, i: int) -> tuple[str, ...]:
+        return ("z", "x", "z_o", "x_o") if i % 2 == 0 else ("x", "z_o", "x_o", "z")
+
+    def _group_sizes(self) -> dict[str, int]:
         lay = self.config.layout
-        x, xo = lay.span("x"), lay.span("x_o")
-        z = (lay.span("z_s")[0], lay.span("z_d")[1])  # z_s and z_d are adjacent
-        zo = (lay.span("z_so")[0], lay.span("z_do")[1])
-        even = ((x, z), (xo, zo))
-        odd = ((x, zo), (xo, z))
-        return even, odd
+        return {"x": lay.search, "x_o": lay.search_o, "z": 2 * lay.template, "z_o": 2 * lay.template_o}
+
+    def _final_rows(self, i: int):
+        """Rows the last block must produce (search tokens x and dynamic-template tokens z_d) in
+        block ``i``'s order, per group, and where x and z_d land in that output."""
+        n = self._group_sizes()
+        n_zd = self.config.layout.template
+        if i % 2 == 0:  # [z_s, z_d, x | z_o, x_o]: z_d and x are adjacent in group 1
+            rows = ((n["z"] - n_zd, n["z"] + n["x"]), None)
+            return rows, (n_zd, n_zd + n["x"]), (0, n_zd)
+        total = sum(n.values())  # [x, z_o | x_o, z_s, z_d]: x opens group 1, z_d closes group 2
+        rows = ((0, n["x"]), (total - n_zd, total))
+        return rows, (0, n["x"]), (n["x"], n["x"] + n_zd)
 
     # --- pieces --------------------------------------------------------------------------------
     def preprocess(self, img: torch.Tensor) -> torch.Tensor:
@@ -76,27 +89,38 @@ class MATrack(nn.Module):
         img = img[:, [2, 1, 0]]
         return img * self.pixel_scale + self.pixel_shift
 
-    def forward_features(self, template_static, template_dynamic, search) -> torch.Tensor:
-        """Backbone: tokens (B, N, C) in the order [x, x_o, z_s, z_d, z_so, z_do], final-normed."""
+    def forward_features(self, template_static, template_dynamic, search) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone: final-normed search tokens x (B, N_x, C) and dynamic-template tokens z_d (B, N_z, C)."""
         x, x_o = self.patch_embed(self.preprocess(search))
-        z_s, z_so = self.patch_embed(self.preprocess(template_static))
-        z_d, z_do = self.patch_embed(self.preprocess(template_dynamic))
-        tokens = self.mhb(
+        # both templates in one stem call (the stem's BatchNorm is frozen: batching changes nothing)
+        z, z_o = self.patch_embed(self.preprocess(torch.cat([template_static, template_dynamic], dim=0)))
+        (z_s, z_d), (z_so, z_do) = z.chunk(2, dim=0), z_o.chunk(2, dim=0)
+        x, x_o, z, z_o = self.mhb(
             x + self.pos_search, x_o + self.pos_search_o,
             z_s + self.pos_template, z_d + self.pos_template,
             z_so + self.pos_template_o, z_do + self.pos_template_o,
         )
-        even, odd = self._groups
+        groups = {"x": x, "x_o": x_o, "z": z, "z_o": z_o}
+        tokens = torch.cat([groups[g] for g in self.block_order(0)], dim=1)
+        n, n_z = self._group_sizes(), z.shape[1]
+        last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            tokens = block(tokens, even if i % 2 == 0 else odd)
-        return self.norm(tokens)
+            if i % 2 == 1:  # even order -> odd order: z moves to the end
+                tokens = torch.cat([tokens[:, n_z:], tokens[:, :n_z]], dim=1)
+            elif i > 0:  # odd -> even: z back to the front
+                tokens = torch.cat([tokens[:, -n_z:], tokens[:, :-n_z]], dim=1)
+            first, second = self.block_order(i)[:2]
+            split = n[first] + n[second]
+            if i < last:
+                tokens = block(tokens, split)
+            else:
+                rows, (xa, xb), (da, db) = self._final_rows(i)
+                tokens = self.norm(block(tokens, split, rows))
+        return tokens[:, xa:xb], tokens[:, da:db]
 
-    def forward_head(self, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
-        lay, fs = self.config.layout, self.config.feat_size
-        search_tokens = tokens[:, : lay.search]
-        a, b = lay.span("z_d")
-        dynamic_tokens = tokens[:, a:b]
-        feat = search_tokens.transpose(1, 2).reshape(tokens.shape[0], -1, fs, fs)
+    def forward_head(self, search_tokens: torch.Tensor, dynamic_tokens: torch.Tensor) -> dict[str, torch.Tensor]:
+        fs = self.config.feat_size
+        feat = search_tokens.transpose(1, 2).reshape(search_tokens.shape[0], -1, fs, fs)
         score_logits, size_map, offset_map = self.head(feat)
         return {
             "score_logits": score_logits,
@@ -109,7 +133,7 @@ class MATrack(nn.Module):
 
     def predict(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
         """Graph-1 outputs plus the score logits the training loss needs."""
-        return self.forward_head(self.forward_features(template_static, template_dynamic, search))
+        return self.forward_head(*self.forward_features(template_static, template_dynamic, search))
 
     def confidence(self, search_tokens: torch.Tensor, dynamic_tokens: torch.Tensor) -> torch.Tensor:
         """Graph 2: NTC update confidence s_c in (0, 1), shape (B, 1)."""

@@ -169,10 +169,14 @@ def compact_checkpoint(src: str | Path, dst: str | Path) -> Path:
     return dst
 
 
-def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float) -> float:
+def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float,
+           warm_from: int = 0) -> float:
+    """Step schedule with a linear warm-up over ``warmup`` steps counted from ``warm_from``: 0 for a
+    fresh run, the resume step when a stage resumes without optimizer state (a compact checkpoint), since
+    a new AdamW has no moment estimates and a full-size first step would undo what was learned."""
     lr = cfg_lr * (factor if step >= int(drop_at * total) else 1.0)
-    if warmup and step < warmup:
-        lr *= (step + 1) / warmup
+    if warmup and step - warm_from < warmup:
+        lr *= (step - warm_from + 1) / warmup
     return lr
 
 
@@ -293,8 +297,11 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         if stem_ids:
             groups.append({"params": [p for p in params if id(p) in stem_ids], "lr_scale": cfg.stem_lr_scale})
         opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        warm_from = 0
         if opt_state:
             opt.load_state_dict(opt_state)
+        else:
+            warm_from = step  # fresh optimizer on resumed weights: warm up again
         net = PredictView(model)  # what DDP wraps: prediction with logits
         if world > 1:
             net = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
@@ -302,7 +309,8 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
         t0, done0 = time.time(), done
         while step < cfg.steps and done < budget and not _out_of_time(deadline, world, device):
-            lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor)
+            lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor,
+                        warm_from)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             batch = on_device(next(batches))
