@@ -67,18 +67,31 @@ class TimedBackend:
         self.ntc: list[float] = []
         self.maps: list[dict] = []
 
-    def run_graph1(self, zs, zd, x):
+    def run_graph1(self, tokens, x):
         t = time.perf_counter()
-        out = self.inner.run_graph1(zs, zd, x)
+        out = self.inner.run_graph1(tokens, x)
         self.g1.append(time.perf_counter() - t)
         self.maps.append(out)
         return out
 
-    def run_ntc(self, st, dt):
+    def run_ntc(self, st, dt, zs, zd):
         t = time.perf_counter()
-        out = self.inner.run_ntc(st, dt)
+        out = self.inner.run_ntc(st, dt, zs, zd)
         self.ntc.append(time.perf_counter() - t)
         return out
+
+    def encode_templates(self, zs, zd):  # at init only: not a per-frame cost
+        return self.inner.encode_templates(zs, zd)
+
+
+def random_feeds(sess: ort.InferenceSession, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Fresh random inputs for any graph: uint8 crops, float32 tokens of unit scale."""
+    feeds = {}
+    for i in sess.get_inputs():
+        shape = [int(d) for d in i.shape]
+        feeds[i.name] = (rng.integers(0, 256, shape, dtype=np.uint8) if i.type == "tensor(uint8)"
+                         else rng.standard_normal(shape).astype(np.float32))
+    return feeds
 
 
 def load_frames(args) -> tuple[list[np.ndarray], tuple[float, float, float, float], str]:
@@ -190,7 +203,8 @@ def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 20) -> float:
 def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
     import torch
 
-    from matrack_rt.model import build_model, count_flops, count_parameters
+    from matrack_rt.model import build_model, count_parameters
+    from matrack_rt.model.matrack import count_graph_flops
     from matrack_rt.model.export import export_graphs
 
     peak = matmul_peak_gflops(threads)
@@ -198,10 +212,14 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
             model = build_model(name, seed=0).eval()
-            flops = count_flops(model)
+            flops = count_graph_flops(model)[0]  # graph 1: what runs on every frame
             g1, _ = export_graphs(model, Path(tmp) / f"{name}.onnx")
             om = OnnxModel(g1, providers=["CPUExecutionProvider"], intra_op_threads=threads)
-            ins = {k: v.numpy() for k, v in model.example_inputs().items()}
+            crops = model.example_inputs()
+            with torch.no_grad():
+                tokens = model.encode_templates(crops["template_static"], crops["template_dynamic"])
+            tin = {"template_tokens": tokens, "search": crops["search"]}
+            ins = {k: v.numpy() for k, v in tin.items()}
             n = frames if model.config.embed_dim < 768 else max(5, frames // 10)
             for _ in range(3):
                 om.run_graph1(**ins)
@@ -211,11 +229,10 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
             ort_s = (time.perf_counter() - t) / n
             torch.set_num_threads(threads)
             with torch.no_grad():
-                tin = model.example_inputs()
-                model.predict(**tin)
+                model.predict_tokens(**tin)
                 t = time.perf_counter()
                 for _ in range(max(3, n // 4)):
-                    model.predict(**tin)
+                    model.predict_tokens(**tin)
                 torch_s = (time.perf_counter() - t) / max(3, n // 4)
             gflops = flops / 1e9
             rows.append({"config": name, "params_m": count_parameters(model) / 1e6, "gflops": gflops,
@@ -235,7 +252,7 @@ def _graph1_latency(path: Path, threads: int, level, n: int, iobinding: bool = F
     so.graph_optimization_level = level
     s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
-    feed = {i.name: rng.integers(0, 256, i.shape, dtype=np.uint8) for i in s.get_inputs()}
+    feed = random_feeds(s, rng)
     names = [o.name for o in s.get_outputs()]
     if iobinding:
         b = s.io_binding()
@@ -293,7 +310,7 @@ def profile_graph1(path: Path, threads: int, n: int, top: int = 12) -> dict:
         so.profile_file_prefix = str(Path(tmp) / "g1")
         sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         rng = np.random.default_rng(0)
-        feeds = {i.name: rng.integers(0, 256, [int(d) for d in i.shape], dtype=np.uint8) for i in sess.get_inputs()}
+        feeds = random_feeds(sess, rng)
         for _ in range(n):
             sess.run(None, feeds)
         trace = json.loads(Path(sess.end_profiling()).read_text())

@@ -56,12 +56,15 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str
     class Recorder:
         metadata = base.metadata
 
-        def run_graph1(self, zs, zd, x):
-            feeds.append({"template_static": zs.copy(), "template_dynamic": zd.copy(), "search": x.copy()})
-            return base.run_graph1(zs, zd, x)
+        def run_graph1(self, tokens, x):
+            feeds.append({"template_tokens": tokens.copy(), "search": x.copy()})
+            return base.run_graph1(tokens, x)
 
-        def run_ntc(self, st, dt):
-            return base.run_ntc(st, dt)
+        def run_ntc(self, st, dt, zs, zd):
+            return base.run_ntc(st, dt, zs, zd)
+
+        def encode_templates(self, zs, zd):
+            return base.encode_templates(zs, zd)
 
     if dataset:
         import cv2

@@ -28,8 +28,9 @@ class ScriptedBackend:
         self.feat = feat
         self._conf = 0.9
 
-    def run_graph1(self, template_static, template_dynamic, search):
-        assert template_static.shape == (1, 32, 32, 3) and search.shape == (1, 64, 64, 3)
+    def run_graph1(self, template_tokens, search):
+        assert template_tokens.shape == (1, 2, 3) and search.shape == (1, 64, 64, 3)
+        self.last_tokens = template_tokens
         score, cell, size, conf = self.script[min(self.calls, len(self.script) - 1)]
         self.calls += 1
         f = self.feat
@@ -42,6 +43,12 @@ class ScriptedBackend:
         return {"score_map": s, "size_map": sz, "offset_map": off,
                 "search_tokens": np.zeros((1, 4, 8), np.float32), "dynamic_tokens": np.zeros((1, 1, 8), np.float32)}
 
-    def run_ntc(self, search_tokens, dynamic_tokens):
+    def run_ntc(self, search_tokens, dynamic_tokens, template_static, template_dynamic):
         self.ntc_calls += 1
-        return self._conf
+        return self._conf, self.encode_templates(template_static, template_dynamic)
+
+    def encode_templates(self, template_static, template_dynamic):
+        """Tokens that tell the two crops apart: per-channel means of each."""
+        assert template_static.shape == template_dynamic.shape == (1, 32, 32, 3)
+        means = [c.reshape(-1, 3).mean(axis=0) for c in (template_static, template_dynamic)]
+        return np.stack(means)[None].astype(np.float32)

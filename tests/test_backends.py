@@ -35,12 +35,13 @@ def test_graph_parity_with_onnxruntime(make, fixture, request):
         rng = np.random.default_rng()
         zs, zd = (rng.integers(0, 256, (1, m.template_size, m.template_size, 3), dtype=np.uint8) for _ in range(2))
         x = rng.integers(0, 256, (1, m.search_size, m.search_size, 3), dtype=np.uint8)
-        a, b = ref.run_graph1(zs, zd, x), other.run_graph1(zs, zd, x)
+        ta, tb = ref.encode_templates(zs, zd), other.encode_templates(zs, zd)
+        assert np.abs(ta - tb).max() / max(1.0, np.abs(ta).max()) <= 1e-3
+        a, b = ref.run_graph1(ta, x), other.run_graph1(ta, x)
         for name in GRAPH1_OUTPUTS:
             err = np.abs(a[name] - b[name]).max() / max(1.0, np.abs(a[name]).max())
             assert err <= 1e-3, (name, err)
-        ca = ref.run_ntc(a["search_tokens"], a["dynamic_tokens"])
-        cb = other.run_ntc(a["search_tokens"], a["dynamic_tokens"])
+        (ca, _), (cb, _) = (m_.run_ntc(a["search_tokens"], a["dynamic_tokens"], zs, zd) for m_ in (ref, other))
         assert abs(ca - cb) <= 1e-3
 
 

@@ -73,7 +73,7 @@ def test_info_prints_metadata(micro_export, capsys):
     _, g1 = micro_export
     assert main(["info", str(g1)]) == 0
     out = capsys.readouterr().out
-    assert "matrack_rt.model_id" in out and "matrack_rt.search_size" in out and "template_static" in out
+    assert "matrack_rt.model_id" in out and "matrack_rt.search_size" in out and "template_tokens tensor(float) [1, 10, 32]" in out
 
 
 def test_eval_writes_results_resumes_and_report_recomputes(micro_export, tmp_path, capsys):

@@ -156,10 +156,15 @@ def test_default_band_updates_on_high_confidence_and_template_changes(rng):
     t = Tracker(backend, min_update_interval=10)
     t.init(f, (60, 40, 20, 20))
     before = t._state.template_dynamic.copy()
+    tokens_before = t._state.template_tokens.copy()
     results = [t.track(f) for _ in range(12)]
     assert [r.frame_index for r in results if r.template_updated] == [10]
     assert not np.array_equal(before, t._state.template_dynamic)
     np.testing.assert_array_equal(t._state.template_static, before)  # the static one never changes
+    # graph 1 now runs on the tokens of (static, new dynamic), as graph 2 encoded them
+    np.testing.assert_array_equal(t._state.template_tokens, backend.encode_templates(before, t._state.template_dynamic))
+    assert not np.array_equal(tokens_before, t._state.template_tokens)
+    np.testing.assert_array_equal(backend.last_tokens, t._state.template_tokens)  # frames 11, 12 used them
 
 
 def test_template_updates_off_never_runs_the_ntc(rng):
@@ -172,6 +177,7 @@ def test_template_updates_off_never_runs_the_ntc(rng):
     assert not any(r.template_updated for r in results) and backend.ntc_calls == 0
     assert all(np.isnan(r.confidence) for r in results)
     np.testing.assert_array_equal(before, t._state.template_dynamic)
+    np.testing.assert_array_equal(backend.last_tokens, backend.encode_templates(before, before))
 
 
 @pytest.mark.parametrize(

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, ModelFileError, ModelMismatchError
-from .graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, ntc_path_for
+from .graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, ntc_path_for
 from .session import ModelMetadata, read_metadata
 
 BACKENDS = ("onnxruntime", "openvino", "opencv")
@@ -65,15 +65,19 @@ class OpenCVDnnBackend:
             cv2.setNumThreads(threads)  # OpenCV's pool is process-wide
         self.precision = "f32"
 
-    def run_graph1(self, template_static, template_dynamic, search) -> dict[str, np.ndarray]:
-        for name, value in zip(GRAPH1_INPUTS, (template_static, template_dynamic, search)):
-            self._g1.setInput(value, name)
+    def run_graph1(self, template_tokens, search) -> dict[str, np.ndarray]:
+        for name, value in zip(GRAPH1_INPUTS, (template_tokens, search)):
+            self._g1.setInput(np.ascontiguousarray(value), name)
         return dict(zip(GRAPH1_OUTPUTS, self._g1.forward(list(GRAPH1_OUTPUTS))))
 
-    def run_ntc(self, search_tokens, dynamic_tokens) -> float:
-        self._g2.setInput(np.ascontiguousarray(search_tokens), "search_tokens")
-        self._g2.setInput(np.ascontiguousarray(dynamic_tokens), "dynamic_tokens")
-        return float(self._g2.forward("confidence").reshape(-1)[0])
+    def run_ntc(self, search_tokens, dynamic_tokens, template_static, template_dynamic) -> tuple[float, np.ndarray]:
+        for name, value in zip(GRAPH2_INPUTS, (search_tokens, dynamic_tokens, template_static, template_dynamic)):
+            self._g2.setInput(np.ascontiguousarray(value), name)
+        conf, tokens = self._g2.forward(list(GRAPH2_OUTPUTS))
+        return float(conf.reshape(-1)[0]), tokens
+
+    def encode_templates(self, template_static, template_dynamic) -> np.ndarray:
+        return self.run_ntc(*self.metadata.zero_tokens(), template_static, template_dynamic)[1]
 
 
 class OpenVINOBackend:
@@ -105,16 +109,21 @@ class OpenVINOBackend:
             raise ModelFileError(f"OpenVINO cannot compile {self.path.name}: {exc}") from exc
         self._req1, self._req2 = self._g1.create_infer_request(), self._g2.create_infer_request()
         self._out1 = [self._g1.output(n) for n in GRAPH1_OUTPUTS]
+        self._out2 = [self._g2.output(n) for n in GRAPH2_OUTPUTS]
 
-    def run_graph1(self, template_static, template_dynamic, search) -> dict[str, np.ndarray]:
-        res = self._req1.infer({"template_static": template_static, "template_dynamic": template_dynamic,
-                                "search": search})
+    def run_graph1(self, template_tokens, search) -> dict[str, np.ndarray]:
+        res = self._req1.infer({"template_tokens": template_tokens, "search": search})
         # copies: the request's buffers are reused by the next inference
         return {n: np.array(res[o]) for n, o in zip(GRAPH1_OUTPUTS, self._out1)}
 
-    def run_ntc(self, search_tokens, dynamic_tokens) -> float:
-        res = self._req2.infer({"search_tokens": search_tokens, "dynamic_tokens": dynamic_tokens})
-        return float(np.asarray(next(iter(res.values()))).reshape(-1)[0])
+    def run_ntc(self, search_tokens, dynamic_tokens, template_static, template_dynamic) -> tuple[float, np.ndarray]:
+        res = self._req2.infer(dict(zip(GRAPH2_INPUTS, (search_tokens, dynamic_tokens, template_static,
+                                                        template_dynamic))))
+        conf, tokens = (res[o] for o in self._out2)
+        return float(np.asarray(conf).reshape(-1)[0]), np.array(tokens)
+
+    def encode_templates(self, template_static, template_dynamic) -> np.ndarray:
+        return self.run_ntc(*self.metadata.zero_tokens(), template_static, template_dynamic)[1]
 
 
 def make_backend(kind: str, path, **options):

@@ -1,15 +1,21 @@
 """Names shared by the torch model, the exporter and the runtime: the contract of the two graphs.
 
-Graph 1 (backbone + head): three uint8 crops (1, H, W, 3) BGR in; the score / size / offset maps and
-the two token sets the NTC needs out. The runtime decodes the maps itself because the Hanning window
-is applied to the score map before the peak is taken (and can be switched off).
-Graph 2 (NTC): graph 1's token outputs in, under the same names; the confidence s_c in (0, 1) out.
+Graph 1 (backbone + head), run on every frame: the template tokens (float32 (1, N_t, C), what graph 2
+made of the two templates) and the search crop (uint8 (1, S, S, 3) BGR) in; the score / size / offset
+maps and the two token sets the NTC needs out. The runtime decodes the maps itself because the Hanning
+window is applied to the score map before the peak is taken (and can be switched off).
+Graph 2 (NTC, the template side), run at init and when an update is possible: graph 1's token
+outputs and the two template crops (uint8 (1, T, T, 3) BGR: the static one and the candidate dynamic
+one) in; the confidence s_c in (0, 1) and the template tokens of that pair out. The template tokens
+do not depend on the search frame (stem + MHB template fusion, paper eq. 1-2), so the runtime keeps
+them and graph 1 never recomputes them: 12% of graph 1's time on the edge model (benchmarks/results).
+At init there are no tokens yet: the runtime feeds zeros and reads only ``template_tokens``.
 """
 
-GRAPH1_INPUTS = ("template_static", "template_dynamic", "search")
+GRAPH1_INPUTS = ("template_tokens", "search")
 GRAPH1_OUTPUTS = ("score_map", "size_map", "offset_map", "search_tokens", "dynamic_tokens")
-GRAPH2_INPUTS = ("search_tokens", "dynamic_tokens")
-GRAPH2_OUTPUTS = ("confidence",)
+GRAPH2_INPUTS = ("search_tokens", "dynamic_tokens", "template_static", "template_dynamic")
+GRAPH2_OUTPUTS = ("confidence", "template_tokens")
 
 ROLE_BACKBONE = "backbone_head"
 ROLE_NTC = "ntc"
@@ -34,7 +40,7 @@ META_KEYS = (
     "matrack_rt.exporter_version",
     "matrack_rt.precision",
 )
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 1: graph 1 took the three crops (no template caching)
 INPUT_FORMAT = "uint8 NHWC BGR 0..255"
 
 

@@ -15,7 +15,8 @@ import numpy as np
 import onnxruntime as ort
 
 from .calibrate import read_calibration
-from .errors import ModelFileError, ModelMismatchError
+from .config import MATrackConfig
+from .errors import ConfigError, ModelFileError, ModelMismatchError
 from .graph_io import (
     FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
     ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
@@ -79,6 +80,24 @@ class ModelMetadata:
     @property
     def config(self) -> dict:
         return json.loads(self.props.get("matrack_rt.config", "{}"))
+
+    @property
+    def token_shapes(self) -> dict[str, tuple[int, int, int]]:
+        """Shapes of the float inputs: ``template_tokens`` (graph 1), ``search_tokens`` and
+        ``dynamic_tokens`` (graph 2), from the configuration in the metadata."""
+        try:
+            cfg = MATrackConfig.from_dict(self.config)
+        except ConfigError as exc:
+            raise ModelFileError(f"{self.config_name}: the configuration in its metadata is unusable: {exc}") from exc
+        lay, c = cfg.layout, cfg.embed_dim
+        return {"template_tokens": (1, 2 * lay.template + 2 * lay.template_o, c),
+                "search_tokens": (1, lay.search, c), "dynamic_tokens": (1, lay.template, c)}
+
+    def zero_tokens(self) -> tuple[np.ndarray, np.ndarray]:
+        """Placeholder (search_tokens, dynamic_tokens) for graph 2 at init, when only its
+        ``template_tokens`` output is wanted."""
+        shapes = self.token_shapes
+        return (np.zeros(shapes["search_tokens"], np.float32), np.zeros(shapes["dynamic_tokens"], np.float32))
 
 
 def default_providers() -> list[str]:
@@ -206,25 +225,37 @@ class OnnxModel:
             )
         m = self.metadata
         t, s = m.template_size, m.search_size
-        u8 = "tensor(uint8)"
+        u8, f32 = "tensor(uint8)", "tensor(float)"
+        tok = {k: (list(v), f32) for k, v in m.token_shapes.items()}
         _check_io(self._g1, self.path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, {
+            "template_tokens": tok["template_tokens"], "search": ([1, s, s, 3], u8),
+        })
+        _check_io(self._g2, self.ntc_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, {
+            "search_tokens": tok["search_tokens"], "dynamic_tokens": tok["dynamic_tokens"],
             "template_static": ([1, t, t, 3], u8), "template_dynamic": ([1, t, t, 3], u8),
-            "search": ([1, s, s, 3], u8),
         })
-        _check_io(self._g2, self.ntc_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, {})
         self._out1 = list(GRAPH1_OUTPUTS)
+        self._out2 = list(GRAPH2_OUTPUTS)
 
-    def run_graph1(self, template_static: np.ndarray, template_dynamic: np.ndarray,
-                   search: np.ndarray) -> dict[str, np.ndarray]:
-        """Crops (1, H, W, 3) uint8 BGR -> graph-1 outputs by name."""
-        out = self._g1.run(self._out1, {
-            "template_static": template_static, "template_dynamic": template_dynamic, "search": search,
-        })
+    def run_graph1(self, template_tokens: np.ndarray, search: np.ndarray) -> dict[str, np.ndarray]:
+        """Template tokens (1, N_t, C) float32 and the search crop (1, S, S, 3) uint8 BGR ->
+        graph-1 outputs by name."""
+        out = self._g1.run(self._out1, {"template_tokens": template_tokens, "search": search})
         return dict(zip(self._out1, out))
 
-    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray) -> float:
-        (conf,) = self._g2.run(["confidence"], {"search_tokens": search_tokens, "dynamic_tokens": dynamic_tokens})
-        return float(conf.reshape(-1)[0])
+    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray, template_static: np.ndarray,
+                template_dynamic: np.ndarray) -> tuple[float, np.ndarray]:
+        """Graph 2: the NTC confidence for graph 1's tokens, and the template tokens of the pair
+        (static crop, candidate dynamic crop), which the tracker keeps if it accepts the update."""
+        conf, tokens = self._g2.run(self._out2, {
+            "search_tokens": search_tokens, "dynamic_tokens": dynamic_tokens,
+            "template_static": template_static, "template_dynamic": template_dynamic,
+        })
+        return float(conf.reshape(-1)[0]), tokens
+
+    def encode_templates(self, template_static: np.ndarray, template_dynamic: np.ndarray) -> np.ndarray:
+        """Template tokens of a crop pair (at init: no tokens exist yet, so the NTC part gets zeros)."""
+        return self.run_ntc(*self.metadata.zero_tokens(), template_static, template_dynamic)[1]
 
     @property
     def active_providers(self) -> list[str]:

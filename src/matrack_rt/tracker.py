@@ -52,14 +52,16 @@ def default_model_path() -> Path:
 
 
 class Backend(Protocol):
-    """What the tracker needs of a model: its metadata and the two graphs."""
+    """What the tracker needs of a model: its metadata and the two graphs (``matrack_rt.graph_io``)."""
 
     metadata: ModelMetadata
 
-    def run_graph1(self, template_static: np.ndarray, template_dynamic: np.ndarray,
-                   search: np.ndarray) -> dict[str, np.ndarray]: ...
+    def run_graph1(self, template_tokens: np.ndarray, search: np.ndarray) -> dict[str, np.ndarray]: ...
 
-    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray) -> float: ...
+    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray, template_static: np.ndarray,
+                template_dynamic: np.ndarray) -> tuple[float, np.ndarray]: ...
+
+    def encode_templates(self, template_static: np.ndarray, template_dynamic: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,7 @@ class TrackResult:
 class _State:
     template_static: np.ndarray  # (1, T, T, 3) uint8
     template_dynamic: np.ndarray
+    template_tokens: np.ndarray  # (1, N_t, C) float32: graph 2's encoding of the two crops above
     box: np.ndarray  # (4,) float64 x, y, w, h
     frame_index: int
     last_update: int
@@ -177,7 +180,7 @@ class Tracker:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
             model = OnnxModel(model, ntc_model, providers=providers, intra_op_threads=intra_op_threads)
-        elif not (hasattr(model, "run_graph1") and hasattr(model, "metadata")):
+        elif not all(hasattr(model, a) for a in ("run_graph1", "run_ntc", "encode_templates", "metadata")):
             raise ModelFileError(f"model must be a path, an OnnxModel or a backend, got {type(model).__name__}")
         self.model: Backend = model
         meta = model.metadata
@@ -215,7 +218,8 @@ class Tracker:
         template = self._template(img, b)  # centred on the box as given, even if it leaves the frame
         h, w = img.shape[:2]
         state_box = clip_box(b, w, h, self.clip_margin)
-        self._state = _State(template, template, state_box, 0, 0, (h, w))
+        tokens = self.model.encode_templates(template, template)  # the dynamic template starts as the static one
+        self._state = _State(template, template, tokens, state_box, 0, 0, (h, w))
         self._last = TrackResult(tuple(float(v) for v in state_box), 1.0, math.nan, False, True, 0)
 
     def track(self, frame: np.ndarray) -> TrackResult:
@@ -232,7 +236,7 @@ class Tracker:
         m = self._meta
         info = crop_info(st.box, m.search_factor, m.search_size)
         search = crop(img, info)[None]
-        out = self.model.run_graph1(st.template_static, st.template_dynamic, search)
+        out = self.model.run_graph1(st.template_tokens, search)
         box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
         index = st.frame_index + 1
         ok = score > self.lost_threshold
@@ -240,13 +244,18 @@ class Tracker:
         if ok:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
             new_box = clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
-        confidence, updated, dynamic, last_update = math.nan, False, st.template_dynamic, st.last_update
+        confidence, updated, last_update = math.nan, False, st.last_update
+        dynamic, tokens = st.template_dynamic, st.template_tokens
         if ok and self.template_updates and index - st.last_update >= self.min_update_interval:
-            confidence = self.model.run_ntc(out["search_tokens"], out["dynamic_tokens"])
+            # graph 2 scores the current dynamic template and encodes the candidate in one run
+            candidate = self._template(img, new_box)
+            confidence, candidate_tokens = self.model.run_ntc(out["search_tokens"], out["dynamic_tokens"],
+                                                              st.template_static, candidate)
             low, high = self.update_band
             if low <= confidence <= high:
-                dynamic, updated, last_update = self._template(img, new_box), True, index
-        self._state = replace(st, template_dynamic=dynamic, box=new_box, frame_index=index, last_update=last_update)
+                dynamic, tokens, updated, last_update = candidate, candidate_tokens, True, index
+        self._state = replace(st, template_dynamic=dynamic, template_tokens=tokens, box=new_box, frame_index=index,
+                              last_update=last_update)
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
         return self._last
 

@@ -7,24 +7,31 @@ torch = pytest.importorskip("torch")
 
 from conftest import MICRO, well_conditioned  # noqa: E402
 from matrack_rt.geometry import decode_peak  # noqa: E402
-from matrack_rt.graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, ntc_path_for  # noqa: E402
+from matrack_rt.graph_io import GRAPH1_OUTPUTS, GRAPH2_OUTPUTS, ntc_path_for  # noqa: E402
 from matrack_rt.model import build_model  # noqa: E402
 from matrack_rt.model.export import export_graphs  # noqa: E402
 
 
 def parity(model, g1_path, seeds, tol=1e-4):
+    """Both graphs chained as the runtime chains them (graph 2's template tokens into graph 1) vs
+    torch's forward; graph 2 also on torch's own tokens, so its own error is measured alone."""
     s1 = ort.InferenceSession(str(g1_path), providers=["CPUExecutionProvider"])
     s2 = ort.InferenceSession(ntc_path_for(str(g1_path)), providers=["CPUExecutionProvider"])
     for seed in seeds:
         inp = model.example_inputs(generator=torch.Generator().manual_seed(seed))
         with torch.no_grad():
             ref = model(**inp)
-        got = dict(zip(GRAPH1_OUTPUTS, s1.run(list(GRAPH1_OUTPUTS), {k: inp[k].numpy() for k in GRAPH1_INPUTS})))
-        (got["confidence"],) = s2.run(["confidence"], {"search_tokens": got["search_tokens"],
-                                                       "dynamic_tokens": got["dynamic_tokens"]})
-        # graph 2 also on the torch tokens, so its own error is measured without graph 1's
-        (conf_ref_in,) = s2.run(["confidence"], {"search_tokens": ref["search_tokens"].numpy(),
-                                                 "dynamic_tokens": ref["dynamic_tokens"].numpy()})
+        crops = {"template_static": inp["template_static"].numpy(), "template_dynamic": inp["template_dynamic"].numpy()}
+        zeros = {"search_tokens": np.zeros(ref["search_tokens"].shape, np.float32),
+                 "dynamic_tokens": np.zeros(ref["dynamic_tokens"].shape, np.float32)}
+        (tokens,) = s2.run(["template_tokens"], {**zeros, **crops})
+        got = dict(zip(GRAPH1_OUTPUTS, s1.run(list(GRAPH1_OUTPUTS), {"template_tokens": tokens,
+                                                                     "search": inp["search"].numpy()})))
+        got.update(zip(GRAPH2_OUTPUTS, s2.run(list(GRAPH2_OUTPUTS), {
+            "search_tokens": got["search_tokens"], "dynamic_tokens": got["dynamic_tokens"], **crops})))
+        conf_ref_in, _ = s2.run(list(GRAPH2_OUTPUTS), {"search_tokens": ref["search_tokens"].numpy(),
+                                                       "dynamic_tokens": ref["dynamic_tokens"].numpy(), **crops})
+        assert set(got) == set(ref)
         for name, r in ref.items():
             r = r.numpy()
             err = np.abs(got[name] - r).max() / max(1.0, float(np.abs(r).max()))
@@ -61,8 +68,14 @@ def test_metadata_and_shared_model_id(edge_export):
     assert 0.5 < float(p1["matrack_rt.gflops"]) < 1.5
     assert 17 <= m1.opset_import[0].version <= 20
     onnx.checker.check_model(m1, full_check=True)
-    inputs = {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in m1.graph.input}
-    assert inputs == {"template_static": [1, 64, 64, 3], "template_dynamic": [1, 64, 64, 3], "search": [1, 128, 128, 3]}
+    def shapes(m):
+        return {i.name: [d.dim_value for d in i.type.tensor_type.shape.dim] for i in m.graph.input}
+
+    # graph 1: the cached template tokens (2 x 16 ordinary + 2 x 9 O-patch tokens, 192 wide) and the search crop
+    assert shapes(m1) == {"template_tokens": [1, 50, 192], "search": [1, 128, 128, 3]}
+    assert shapes(m2) == {"search_tokens": [1, 64, 192], "dynamic_tokens": [1, 16, 192],
+                          "template_static": [1, 64, 64, 3], "template_dynamic": [1, 64, 64, 3]}
+    assert [o.name for o in m2.graph.output] == ["confidence", "template_tokens"]
 
 
 def test_export_leaves_model_in_eval_and_ids_differ_between_weights(tmp_path):

@@ -83,7 +83,8 @@ def test_backbone_equals_plain_reference(depth):
     model = build_model(cfg, seed=depth).eval()
     inp = model.example_inputs(batch=2, generator=torch.Generator().manual_seed(depth))
     with torch.no_grad():
-        got = model.forward_features(**inp)
+        out = model.predict(**inp)
+        got = out["search_tokens"], out["dynamic_tokens"]
         want = _reference_features(model, **inp)
     for g, w in zip(got, want, strict=True):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
@@ -123,18 +124,19 @@ def test_two_consecutive_blocks_connect_search_groups_through_templates():
     one = build_model(MATrackConfig(**{**MICRO.to_dict(), "depth": 1}), seed=1).eval()
     one.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("blocks.1.")})
 
+    n_x = model.config.layout.search
+
     def x_out(m, bump):
-        def hook(_mod, _inp, out):
+        def hook(_mod, _inp, out):  # the search alignment's output is [x, x_o]: perturb x_o
             if not bump:
                 return out
-            x, x_o, z, z_o = out
-            return x, x_o + 10.0 * torch.randn_like(x_o), z, z_o
+            return torch.cat([out[:, :n_x], out[:, n_x:] + 10.0 * torch.randn_like(out[:, n_x:])], dim=1)
 
-        handle = m.mhb.register_forward_hook(hook)
+        handle = m.mhb.search_alignment.register_forward_hook(hook)
         try:
             torch.manual_seed(0)
             with torch.no_grad():
-                return m.forward_features(**inp)[0]
+                return m.predict(**inp)["search_tokens"]
         finally:
             handle.remove()
 

@@ -17,17 +17,9 @@ from ..graph_io import (
     ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
 )
 from ..weights import WEIGHTS
-from .matrack import ConfidenceView, MATrack, PredictView
+from .matrack import Graph1View, Graph2View, MATrack
 
 DEFAULT_OPSET = 17  # portable: opset 23+ emits the Attention op unknown to older runtimes / TensorRT
-
-
-class _Graph1(PredictView):
-    """Graph 1: the prediction's outputs in GRAPH1_OUTPUTS order (the logits stay out)."""
-
-    def forward(self, template_static, template_dynamic, search):
-        out = super().forward(template_static, template_dynamic, search)
-        return tuple(out[k] for k in GRAPH1_OUTPUTS)
 
 
 def model_id(model: MATrack) -> str:
@@ -103,16 +95,17 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
     mid = model_id(model)
     from .matrack import count_flops
 
-    gflops = f"{count_flops(model) / 1e9:.3f}"  # graph 1 + NTC, for `matrack-rt info` and the docs
+    gflops = f"{count_flops(model) / 1e9:.3f}"  # both graphs, for `matrack-rt info` and the docs
     ins = model.example_inputs(generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
-        args1 = tuple(ins[k] for k in GRAPH1_INPUTS)
-        out = model.predict(*args1)
-        args2 = tuple(out[k] for k in GRAPH2_INPUTS)
+        out = model(**ins)
+    feeds = {**ins, **out}
+    args1 = tuple(feeds[k] for k in GRAPH1_INPUTS)
+    args2 = tuple(feeds[k] for k in GRAPH2_INPUTS)
     for module, args, path, names_in, names_out, role in (
         # Wrappers in eval too: the exporter restores each wrapper's mode recursively afterwards.
-        (_Graph1(model).eval(), args1, g1_path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, ROLE_BACKBONE),
-        (ConfidenceView(model).eval(), args2, g2_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_NTC),
+        (Graph1View(model).eval(), args1, g1_path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, ROLE_BACKBONE),
+        (Graph2View(model).eval(), args2, g2_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_NTC),
     ):
         tmp = path.with_name(path.name + ".tmp")
         _export(module, args, tmp, names_in, names_out, opset)

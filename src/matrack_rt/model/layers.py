@@ -104,13 +104,22 @@ class MultiscaleHierarchyBlender(nn.Module):
                                                           (((0, 2 * n_z),), ((2 * n_z, n_t),)), n_x + n_xo, n_t),
                              persistent=False)
 
-    def forward(self, x, x_o, z_s, z_d, z_so, z_do) -> tuple[torch.Tensor, ...]:
-        """Returns (F_R, F_Ro, F_Z, F_Zo); F_Z = [Z_s', Z_d'] and F_Zo = [Z_so', Z_do'] (eq. 1-3)."""
+    def fuse_templates(self, z_s, z_d, z_so, z_do) -> torch.Tensor:
+        """Eq. 1-2: [Z_s', Z_d', Z_so', Z_do'] (B, N_t, C). Needs no search frame: the runtime computes
+        it once per template (graph 2) and graph 1 takes it as an input."""
         z = torch.cat([z_s, z_d, z_so, z_do], dim=1)
-        f_z = self.template_fusion(z, z, self.fusion_bias)  # [z_s2, z_d2, z_so2, z_do2]
-        f_r = self.search_alignment(torch.cat([x, x_o], dim=1), f_z, self.alignment_bias)
-        n_x, n_z = x.shape[1], 2 * z_s.shape[1]
-        return f_r[:, :n_x], f_r[:, n_x:], f_z[:, :n_z], f_z[:, n_z:]
+        return self.template_fusion(z, z, self.fusion_bias)
+
+    def align_search(self, x, x_o, f_t) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 3: F_R = CA(X, F_Z), F_Ro = CA(X_o, F_Zo), with ``f_t`` from ``fuse_templates``."""
+        f_r = self.search_alignment(torch.cat([x, x_o], dim=1), f_t, self.alignment_bias)
+        n_x = x.shape[1]
+        return f_r[:, :n_x], f_r[:, n_x:]
+
+    def forward(self, x, x_o, z_s, z_d, z_so, z_do) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(F_R, F_Ro, [F_Z, F_Zo])."""
+        f_t = self.fuse_templates(z_s, z_d, z_so, z_do)
+        return (*self.align_search(x, x_o, f_t), f_t)
 
 
 class AdaptiveKeyTokenGate(nn.Module):

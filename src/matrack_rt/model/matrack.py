@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from ..config import MATrackConfig
-from ..graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_OUTPUTS
+from ..graph_io import GRAPH1_OUTPUTS
 from .layers import (
     CenterHead,
     MultiscaleHierarchyBlender,
@@ -89,20 +89,22 @@ class MATrack(nn.Module):
         img = img[:, [2, 1, 0]]
         return img * self.pixel_scale + self.pixel_shift
 
-    def forward_features(self, template_static, template_dynamic, search) -> tuple[torch.Tensor, torch.Tensor]:
-        """Backbone: final-normed search tokens x (B, N_x, C) and dynamic-template tokens z_d (B, N_z, C)."""
-        x, x_o = self.patch_embed(self.preprocess(search))
+    def encode_templates(self, template_static, template_dynamic) -> torch.Tensor:
+        """Template tokens [Z_s', Z_d', Z_so', Z_do'] (B, N_t, C): stem, positions, MHB fusion.
+        Independent of the search frame, so the runtime computes them only when a template changes."""
         # both templates in one stem call (the stem's BatchNorm is frozen: batching changes nothing)
         z, z_o = self.patch_embed(self.preprocess(torch.cat([template_static, template_dynamic], dim=0)))
         (z_s, z_d), (z_so, z_do) = z.chunk(2, dim=0), z_o.chunk(2, dim=0)
-        x, x_o, z, z_o = self.mhb(
-            x + self.pos_search, x_o + self.pos_search_o,
-            z_s + self.pos_template, z_d + self.pos_template,
-            z_so + self.pos_template_o, z_do + self.pos_template_o,
-        )
-        groups = {"x": x, "x_o": x_o, "z": z, "z_o": z_o}
+        return self.mhb.fuse_templates(z_s + self.pos_template, z_d + self.pos_template,
+                                       z_so + self.pos_template_o, z_do + self.pos_template_o)
+
+    def forward_features(self, template_tokens, search) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone: final-normed search tokens x (B, N_x, C) and dynamic-template tokens z_d (B, N_z, C)."""
+        x, x_o = self.patch_embed(self.preprocess(search))
+        x, x_o = self.mhb.align_search(x + self.pos_search, x_o + self.pos_search_o, template_tokens)
+        n, n_z = self._group_sizes(), 2 * self.config.layout.template
+        groups = {"x": x, "x_o": x_o, "z": template_tokens[:, :n_z], "z_o": template_tokens[:, n_z:]}
         tokens = torch.cat([groups[g] for g in self.block_order(0)], dim=1)
-        n, n_z = self._group_sizes(), z.shape[1]
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             if i % 2 == 1:  # even order -> odd order: z moves to the end
@@ -132,22 +134,29 @@ class MATrack(nn.Module):
         }
 
     def predict(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
-        """Graph-1 outputs plus the score logits the training loss needs."""
-        return self.forward_head(*self.forward_features(template_static, template_dynamic, search))
+        """Graph-1 outputs plus the score logits the training loss needs, from the three crops."""
+        return self.predict_tokens(self.encode_templates(template_static, template_dynamic), search)
+
+    def predict_tokens(self, template_tokens, search) -> dict[str, torch.Tensor]:
+        """The same from cached template tokens (graph 1)."""
+        return self.forward_head(*self.forward_features(template_tokens, search))
 
     def confidence(self, search_tokens: torch.Tensor, dynamic_tokens: torch.Tensor) -> torch.Tensor:
         """Graph 2: NTC update confidence s_c in (0, 1), shape (B, 1)."""
         return self.ntc(search_tokens, dynamic_tokens)
 
     def forward(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
-        """Every output of both exported graphs, keyed by its ONNX output name."""
-        out = self.predict(template_static, template_dynamic, search)
+        """Every output of both exported graphs, keyed by its ONNX output name (graph 2's template
+        tokens for the same pair of templates)."""
+        template_tokens = self.encode_templates(template_static, template_dynamic)
+        out = self.predict_tokens(template_tokens, search)
         result = {k: out[k] for k in GRAPH1_OUTPUTS}
-        result[GRAPH2_OUTPUTS[0]] = self.confidence(out["search_tokens"], out["dynamic_tokens"])
+        result["confidence"] = self.confidence(out["search_tokens"], out["dynamic_tokens"])
+        result["template_tokens"] = template_tokens
         return result
 
     def example_inputs(self, batch: int = 1, generator: torch.Generator | None = None):
-        """Random uint8 crops with the graph-1 input names and shapes."""
+        """Random uint8 crops: the three crops ``forward`` and ``predict`` take, by name."""
         c = self.config
         shapes = {
             "template_static": (batch, c.template_size, c.template_size, 3),
@@ -155,13 +164,13 @@ class MATrack(nn.Module):
             "search": (batch, c.search_size, c.search_size, 3),
         }
         return {
-            name: torch.randint(0, 256, shapes[name], dtype=torch.uint8, generator=generator)
-            for name in GRAPH1_INPUTS
+            name: torch.randint(0, 256, shape, dtype=torch.uint8, generator=generator)
+            for name, shape in shapes.items()
         }
 
 
 class PredictView(nn.Module):
-    """``model.predict`` as a module's forward (what DDP and the exporter wrap)."""
+    """``model.predict`` as a module's forward (what DDP wraps)."""
 
     def __init__(self, model: MATrack) -> None:
         super().__init__()
@@ -172,7 +181,7 @@ class PredictView(nn.Module):
 
 
 class ConfidenceView(nn.Module):
-    """``model.confidence`` (graph 2) as a module's forward."""
+    """``model.confidence`` as a module's forward (what DDP wraps in the NTC stage)."""
 
     def __init__(self, model: MATrack) -> None:
         super().__init__()
@@ -182,18 +191,55 @@ class ConfidenceView(nn.Module):
         return self.model.confidence(search_tokens, dynamic_tokens)
 
 
+class Graph1View(nn.Module):
+    """Graph 1: (template_tokens, search) -> the GRAPH1_OUTPUTS, in that order."""
+
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, template_tokens, search):
+        out = self.model.predict_tokens(template_tokens, search)
+        return tuple(out[k] for k in GRAPH1_OUTPUTS)
+
+
+class Graph2View(nn.Module):
+    """Graph 2: (search_tokens, dynamic_tokens, template_static, template_dynamic) ->
+    (confidence, template_tokens): the NTC's s_c, and the tokens of the candidate template pair."""
+
+    def __init__(self, model: MATrack) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, search_tokens, dynamic_tokens, template_static, template_dynamic):
+        return (self.model.confidence(search_tokens, dynamic_tokens),
+                self.model.encode_templates(template_static, template_dynamic))
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def count_flops(model: MATrack) -> int:
-    """FLOPs (2 x multiply-adds) of one batch-1 frame: graph 1 plus the NTC, counted by torch."""
+def count_graph_flops(model: MATrack) -> tuple[int, int]:
+    """FLOPs (2 x multiply-adds) of one batch-1 run of graph 1 and of graph 2, counted by torch."""
     from torch.utils.flop_counter import FlopCounterMode
 
     inputs = model.example_inputs()
     was_training = model.training
     model.eval()
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        model(**inputs)
+    with torch.no_grad():
+        tokens = model.encode_templates(inputs["template_static"], inputs["template_dynamic"])
+        out = model.predict_tokens(tokens, inputs["search"])
+        with FlopCounterMode(display=False) as c1:
+            model.predict_tokens(tokens, inputs["search"])
+        with FlopCounterMode(display=False) as c2:
+            Graph2View(model)(out["search_tokens"], out["dynamic_tokens"],
+                              inputs["template_static"], inputs["template_dynamic"])
     model.train(was_training)
-    return int(counter.get_total_flops())
+    return int(c1.get_total_flops()), int(c2.get_total_flops())
+
+
+def count_flops(model: MATrack) -> int:
+    """FLOPs of one frame with both graphs: an upper bound, as graph 2 (the NTC and the template
+    encoding) runs at most every ``min_update_interval`` frames."""
+    return sum(count_graph_flops(model))

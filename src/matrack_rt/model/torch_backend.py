@@ -17,11 +17,15 @@ class TorchBackend:
         self.metadata = ModelMetadata.from_props(metadata_for(model, "backbone_head", model_id(model)), "torch model")
 
     @torch.no_grad()
-    def run_graph1(self, template_static, template_dynamic, search) -> dict[str, np.ndarray]:
-        out = self.net.predict(torch.from_numpy(template_static), torch.from_numpy(template_dynamic),
-                               torch.from_numpy(search))
+    def run_graph1(self, template_tokens, search) -> dict[str, np.ndarray]:
+        out = self.net.predict_tokens(torch.from_numpy(template_tokens), torch.from_numpy(search))
         return {k: v.numpy() for k, v in out.items()}
 
     @torch.no_grad()
-    def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray) -> float:
-        return float(self.net.confidence(torch.from_numpy(search_tokens), torch.from_numpy(dynamic_tokens))[0, 0])
+    def run_ntc(self, search_tokens, dynamic_tokens, template_static, template_dynamic) -> tuple[float, np.ndarray]:
+        conf = self.net.confidence(torch.from_numpy(search_tokens), torch.from_numpy(dynamic_tokens))
+        return float(conf[0, 0]), self.encode_templates(template_static, template_dynamic)
+
+    @torch.no_grad()
+    def encode_templates(self, template_static, template_dynamic) -> np.ndarray:
+        return self.net.encode_templates(torch.from_numpy(template_static), torch.from_numpy(template_dynamic)).numpy()
