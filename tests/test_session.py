@@ -66,6 +66,15 @@ def test_pair_with_different_model_ids(micro_export, tmp_path):
         OnnxModel(tmp_path / "m.onnx")
 
 
+def test_format_1_graphs_are_refused_with_the_fix(micro_export, tmp_path):
+    """Format 1 (graph 1 took the three crops) cannot run on this runtime: the error says so."""
+    _, g1 = micro_export
+    _set_meta(g1, tmp_path / "m.onnx", **{"matrack_rt.format": "1"})
+    shutil.copy(ntc_path_for(str(g1)), tmp_path / "m.ntc.onnx")
+    with pytest.raises(ModelFileError, match=r"format '1', this runtime reads '2' \(re-export"):
+        OnnxModel(tmp_path / "m.onnx")
+
+
 def test_swapped_roles(micro_export, tmp_path):
     _, g1 = micro_export
     with pytest.raises(ModelMismatchError, match="roles"):

@@ -57,7 +57,8 @@ class ModelMetadata:
             return props[full]
 
         if get("format") != FORMAT_VERSION:
-            raise ModelFileError(f"{source}: graph format {get('format')!r}, this runtime reads {FORMAT_VERSION!r}")
+            raise ModelFileError(f"{source}: graph format {get('format')!r}, this runtime reads {FORMAT_VERSION!r} "
+                                 "(re-export the checkpoint with export/export_onnx.py)")
         if get("input_format") != INPUT_FORMAT:
             raise ModelFileError(f"{source}: input format {get('input_format')!r}, expected {INPUT_FORMAT!r}")
         try:
