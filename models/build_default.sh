@@ -48,11 +48,10 @@ python benchmarks/ntc_ablation.py models/matrack_edge.onnx --dataset otb --root 
 python benchmarks/ntc_ablation.py models/matrack_edge.onnx --dataset uavdark135 --root data/dev_night --json benchmarks/results/ntc_dev_night.json
 
 # 5. speed on a quiet machine, side by side in one run with NanoTrack and the previous shipped model
-prev=${PREV_MODEL_REV:-07808ca}   # the commit of the previous default model (edge_patch, from scratch)
-mkdir -p runs/prev_model
-for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
-  git show "$prev:models/$f" > "runs/prev_model/$f"
-done
+#    (edge_patch, from scratch, commit 07808ca: its files are graph format 1, so its committed compact
+#    checkpoint is exported again with today's exporter, lost threshold 0.1 as it shipped)
+python export/export_onnx.py --checkpoint checkpoints/edge_synth.pt --out runs/prev_model --name matrack_edge --lost-threshold 0.1
+python export/quantize.py runs/prev_model/matrack_edge.onnx --int8-dynamic
 python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
   --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8,int8s \
   --backends openvino,openvino-bf16,opencv --profile --json benchmarks/results/fps_cpu_edge_real.json
