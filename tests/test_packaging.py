@@ -7,7 +7,6 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from matrack_rt import Tracker, default_model_path
 from matrack_rt.eval.metrics import ope_scores

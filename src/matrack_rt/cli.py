@@ -6,10 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from .errors import MATrackError

@@ -30,7 +30,6 @@ def group_bias(query_groups: tuple[tuple[Span, ...], ...], key_groups: tuple[tup
     return bias
 
 
-
 class Mlp(nn.Module):
     def __init__(self, dim_in: int, hidden: int, dim_out: int | None = None) -> None:
         super().__init__()
