@@ -1,19 +1,23 @@
 #!/usr/bin/env bash
-# GPU benchmark, prepared for a machine with an NVIDIA GPU and onnxruntime-gpu (CUDA, and TensorRT
-# when present): base and edge, fp32 and fp16, one JSON each. Run from the repository root:
-#   bash benchmarks/gpu.sh [OUT_DIR]
-# Not yet run: no GPU was lent to the session that wrote it (see the README's Performance section).
+# GPU benchmark for a machine with an NVIDIA GPU, from the repository root:
+#   bash benchmarks/gpu.sh [OUT_DIR]          (about 6-8 minutes on one H100-class GPU)
+# 1. the torch reference model (what such a machine always has: torch + CUDA): edge (the shipped
+#    weights) and base, fp32 / bf16 / fp16, eager and torch.compile, batch 1 -> gpu_torch.json
+# 2. when onnxruntime-gpu is installed too: the two graphs on its CUDA (and TensorRT) providers.
+# Not yet run: no GPU was lent to the sessions so far (see the README's Performance section).
 set -euo pipefail
 out="${1:-benchmarks/results/gpu}"
 mkdir -p "$out" "$out/models"
-python - <<'PY'
+export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$out/gpu.csv" || true
+python benchmarks/gpu_torch.py --configs edge,base --checkpoint checkpoints/edge_real.pt --frames 200 \
+  --json "$out/gpu_torch.json"
+python - <<'PY' || { echo "onnxruntime has no CUDAExecutionProvider here (pip install onnxruntime-gpu): torch rows only"; exit 0; }
 import onnxruntime as ort, sys
 provs = ort.get_available_providers()
 print("providers:", provs)
-if "CUDAExecutionProvider" not in provs:
-    sys.exit("onnxruntime has no CUDAExecutionProvider here: pip install onnxruntime-gpu")
+sys.exit(0 if "CUDAExecutionProvider" in provs else 1)
 PY
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$out/gpu.csv" || true
 providers=$(python -c "import onnxruntime as o; print(','.join(p for p in ('TensorrtExecutionProvider','CUDAExecutionProvider') if p in o.get_available_providers()))")
 for cfg in edge base; do
   if [ "$cfg" = edge ] && [ -f models/matrack_edge.onnx ]; then

@@ -65,3 +65,28 @@ def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_pat
     assert rep["updates_off"]["updates"] == 0 and rep["updates_off"]["ntc_runs"] == 0
     assert rep["updates_on"]["frames"] == rep["updates_off"]["frames"] == 2 * 14
     assert rep["updates_on"]["ntc_runs"] > 0 and set(rep["lost_threshold_sweep"]) == {"0.0", "0.2"}
+
+
+def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path):
+    """The GPU script's logic, on the CPU (eager only: compiling takes minutes here)."""
+    import pytest
+
+    pytest.importorskip("torch")
+    out = tmp_path / "gpu.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_torch.py"), "--configs", "edge",
+                        "--dtypes", "fp32,bf16", "--modes", "eager", "--device", "cpu", "--frames", "3",
+                        "--warmup", "1", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    assert [(row["config"], row["dtype"], row["mode"]) for row in rep["rows"]] == [("edge", "fp32", "eager"),
+                                                                                  ("edge", "bf16", "eager")]
+    assert all(row["fps"] > 0 and row["p50_ms"] <= row["p99_ms"] and row["graph2_p50_ms"] > 0 for row in rep["rows"])
+    edge = rep["configs"]["edge"]
+    assert 0.3 < edge["graph1_gflops"] < 1.5 and 0 < edge["graph2_gflops"] < edge["graph1_gflops"]
+
+
+def test_gpu_torch_benchmark_rejects_unknown_dtype(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_torch.py"), "--dtypes", "fp8",
+                        "--device", "cpu", "--json", str(tmp_path / "x.json")], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "unknown dtypes ['fp8']" in r.stderr
+    assert not (tmp_path / "x.json").exists()
