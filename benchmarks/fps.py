@@ -379,17 +379,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config-frames", type=int, default=50)
     ap.add_argument("--drift-sequences", type=int, default=0, help="AUC of each variant on K held-out synthetic sequences")
     ap.add_argument("--ablations", action="store_true", help="also measure the alternatives the runtime rejected")
+    ap.add_argument("--raw-graphs", help="comma-separated [label=]path of graph-1 files to time alone beside the "
+                    "shipped int8 graph (e.g. the same weights exported in an older graph format)")
     ap.add_argument("--profile", action="store_true", help="onnxruntime's per-operator profile of graph 1 (1 thread)")
     ap.add_argument("--json", type=Path, help="write all results here")
     args = ap.parse_args(argv)
 
-    model = args.model or default_model_path()
-    default_variant = "fp32"
-    for v, suffix in VARIANT_SUFFIX.items():  # the default file is a variant (int8): name the pair's fp32 graph
-        if suffix and model.name.endswith(suffix + ".onnx"):
-            if args.model is None:
-                default_variant = v
-            model = model.with_name(model.name[: -len(suffix + ".onnx")] + ".onnx")
+    def split_variant(path: Path) -> tuple[Path, str]:
+        """(the pair's fp32 graph, the variant ``path`` is)."""
+        for v, suffix in VARIANT_SUFFIX.items():
+            if suffix and path.name.endswith(suffix + ".onnx"):
+                return path.with_name(path.name[: -len(suffix + ".onnx")] + ".onnx"), v
+        return path, "fp32"
+
+    model, given_variant = split_variant(args.model or default_model_path())
+    shipped, shipped_variant = split_variant(default_model_path())
+    # what Tracker() loads: the shipped default file's variant when this is the shipped model
+    default_variant = shipped_variant if model.resolve() == shipped.resolve() else given_variant
     frames, box, source = load_frames(args)
     threads = [None if t == "default" else int(t) for t in args.threads.split(",")]
     spins = [{"on": True, "off": False}[v] for v in args.spin.split(",")]
@@ -505,6 +511,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.ablations:
         report["ablations"] = ablations(model, frames, box, max([t for t in threads if t] or [1]), args.frames)
         print("ablations: " + ", ".join(f"{k} {v:.2f}" for k, v in report["ablations"].items()))
+    if args.raw_graphs:
+        # graph 1 files alone in plain onnxruntime sessions (any format, e.g. an older export of the
+        # same weights): the before/after of a graph change, per frame, at each thread count
+        pairs = [item.split("=", 1) for item in args.raw_graphs.split(",")]
+        pairs = [("graph1", p[0]) if len(p) == 1 else p for p in pairs]
+        pairs.append(("shipped " + str(variants.get("int8", model).name), str(variants.get("int8", model))))
+        report["raw_graph1_p50_ms"] = {
+            f"{label} t{t}": _graph1_latency(Path(path), t, ort.GraphOptimizationLevel.ORT_ENABLE_ALL, args.frames)
+            for t in sorted({t for t in threads if t} or {1}) for label, path in pairs}
+        print("graph 1 alone, p50 ms: " + ", ".join(f"{k} {v:.2f}" for k, v in report["raw_graph1_p50_ms"].items()))
     if args.profile:
         report["profile"] = {v: profile_graph1(p, 1, max(20, args.frames // 3)) for v, p in variants.items()}
         for v, prof in report["profile"].items():

@@ -63,8 +63,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--root", required=True)
     ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on)")
+    ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
     ap.add_argument("--json", help="write the result here too")
     args = ap.parse_args(argv)
+    bands = []
+    for item in (args.bands.split(",") if args.bands else []):
+        try:
+            low, high = (float(v) for v in item.split(":"))
+        except ValueError:
+            ap.error(f"--bands: {item!r} is not low:high")
+        if not 0 <= low < high <= 1:
+            ap.error(f"--bands: {item!r} needs 0 <= low < high <= 1")
+        bands.append((low, high))
 
     seqs = load_dataset(args.dataset, args.root)
     frames = {s.name: [cv2.imread(f) for f in s.frames] for s in seqs}
@@ -81,7 +91,11 @@ def main(argv: list[str] | None = None) -> int:
     res["updates_on"] = run_arm(model, seqs, frames, **options)
     res["updates_off"] = run_arm(model, seqs, frames, template_updates=False, **options)
     res["paper_band"] = run_arm(model, seqs, frames, update_band=(0.3, 0.8), **options)
-    for arm in ("updates_on", "updates_off", "paper_band"):
+    arms = ["updates_on", "updates_off", "paper_band"]
+    for low, high in bands:
+        arms.append(f"band_{low:g}_{high:g}")
+        res[arms[-1]] = run_arm(model, seqs, frames, update_band=(low, high), **options)
+    for arm in arms:
         r = res[arm]
         print(f"{arm:12s} AUC {r['auc']:5.1f}  updates {r['updates']:4d} / {r['ntc_runs']:4d} NTC runs "
               f"({r['sequences_with_updates']}/{len(seqs)} sequences), mean s_c {r['confidence_mean']}")

@@ -3,6 +3,7 @@
 
     python export/export_onnx.py --config NAME (--checkpoint PATH | --random-init --seed N) --out DIR
                                  [--name FILE_STEM] [--opset 17] [--save-checkpoint] [--lost-threshold T]
+                                 [--update-band LOW,HIGH]
 
 Writes DIR/<stem>.onnx (graph 1: backbone + head) and DIR/<stem>.ntc.onnx (graph 2: NTC); <stem>
 defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the checkpoint exported from.
@@ -33,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset, 17..20")
     ap.add_argument("--save-checkpoint", action="store_true", help="also write the checkpoint exported from")
     ap.add_argument("--lost-threshold", type=float, help="recommended lost-target score threshold to store")
+    ap.add_argument("--update-band", help="NTC update band LOW,HIGH the graphs recommend (default: the config's)")
     args = ap.parse_args(argv)
 
     if args.checkpoint:
@@ -43,6 +45,16 @@ def main(argv: list[str] | None = None) -> int:
         if not args.config:
             ap.error("--random-init needs --config")
         model = build_model(args.config, seed=args.seed).eval()
+    if args.update_band:
+        import dataclasses
+
+        from matrack_rt.errors import ConfigError
+
+        try:
+            low, high = (float(v) for v in args.update_band.split(","))
+            model.config = dataclasses.replace(model.config, update_low=low, update_high=high)
+        except (ValueError, ConfigError) as exc:
+            ap.error(f"--update-band {args.update_band!r}: expected LOW,HIGH with 0 <= LOW < HIGH <= 1 ({exc})")
     stem = args.name or f"matrack_{model.config.name}"
     g1, g2 = export_graphs(model, args.out / f"{stem}.onnx", opset=args.opset)
     if args.lost_threshold is not None:

@@ -135,19 +135,20 @@ def test_lost_target_keeps_the_box_and_recovers(rng):
 
 def test_ntc_update_rule_band_and_interval(rng):
     f = frame(rng)
-    confs = [0.9, 0.9, 0.2, 0.9, 0.9, 0.9, 0.6, 0.9, 0.9]
+    # s_c seen on frames 1..9; the NTC runs every 2nd frame (2, 4, 6, 8) whatever it answered, so the
+    # in-band 0.6 of the unchecked frames 3, 5, 7 never counts
+    confs = [0.6, 0.2, 0.6, 0.9, 0.6, 0.6, 0.6, 0.9, 0.6]
     script = [(0.9, CENTER, (0.2, 0.2), c) for c in confs]
     backend = ScriptedBackend(script)
     t = Tracker(backend, min_update_interval=2, update_band=(0.5, 0.8))
     t.init(f, (60, 40, 20, 20))
     results = [t.track(f) for _ in confs]
-    # frame 1: interval not reached (1 < 2) -> NTC not run
-    assert np.isnan(results[0].confidence) and not results[0].template_updated
-    # frame 2: 0.2 is not in [0.5, 0.8]; frame 3: 0.9 not in the band; ...; frame 7: 0.6 -> update
-    updated = [r.frame_index for r in results if r.template_updated]
-    assert updated == [7]
-    assert results[6].confidence == pytest.approx(0.6)
-    assert backend.ntc_calls == sum(not np.isnan(r.confidence) for r in results)
+    checked = [r.frame_index for r in results if not np.isnan(r.confidence)]
+    assert checked == [2, 4, 6, 8]
+    # frame 2: 0.2 below the band; frame 4: 0.9 above it; frame 6: 0.6 -> update; frame 8: 0.9
+    assert [r.frame_index for r in results if r.template_updated] == [6]
+    assert [results[i - 1].confidence for i in checked] == pytest.approx([0.2, 0.9, 0.6, 0.9])
+    assert backend.ntc_calls == len(checked)
 
 
 def test_default_band_updates_on_high_confidence_and_template_changes(rng):

@@ -72,7 +72,7 @@ class TrackResult:
         box: (x, y, w, h) floats in frame pixels (the previous box when ``ok`` is False).
         score: peak of the (windowed) score map in [0, 1].
         confidence: NTC confidence s_c in (0, 1); NaN on frames where no update was possible
-            (target lost or within ``min_update_interval`` of the last update), as the NTC graph
+            (target lost or within ``min_update_interval`` of the last NTC run), as the NTC graph
             is only run when its answer can change something.
         template_updated: the dynamic template was replaced from this frame.
         ok: ``score`` is above the lost-target threshold.
@@ -98,7 +98,7 @@ class _State:
     template_tokens: np.ndarray  # (1, N_t, C) float32: graph 2's encoding of the two crops above
     box: np.ndarray  # (4,) float64 x, y, w, h
     frame_index: int
-    last_update: int
+    last_check: int  # frame of the last NTC run (or of init)
     frame_shape: tuple[int, int]
 
 
@@ -163,7 +163,9 @@ class Tracker:
         update_band: NTC band ``(low, high)``; the dynamic template is replaced when
             low <= s_c <= high. Default: the model's metadata (0.5, 1.0); the paper's literal
             band is ``(0.3, 0.8)``.
-        min_update_interval: frames between two template updates (>= 1).
+        min_update_interval: frames between two NTC runs, and so between two template updates
+            (>= 1). Counted from the last run, accepted or not: graph 2 also encodes the candidate
+            template, so it is not run on every frame while the confidence stays out of the band.
         template_updates: False keeps the first dynamic template for good (the NTC graph never
             runs): the "updates off" arm of an NTC ablation.
         lost_threshold: ``ok`` is False when the score is at or below this (default: the model's
@@ -244,18 +246,19 @@ class Tracker:
         if ok:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
             new_box = clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
-        confidence, updated, last_update = math.nan, False, st.last_update
+        confidence, updated, last_check = math.nan, False, st.last_check
         dynamic, tokens = st.template_dynamic, st.template_tokens
-        if ok and self.template_updates and index - st.last_update >= self.min_update_interval:
+        if ok and self.template_updates and index - st.last_check >= self.min_update_interval:
             # graph 2 scores the current dynamic template and encodes the candidate in one run
             candidate = self._template(img, new_box)
             confidence, candidate_tokens = self.model.run_ntc(out["search_tokens"], out["dynamic_tokens"],
                                                               st.template_static, candidate)
             low, high = self.update_band
             if low <= confidence <= high:
-                dynamic, tokens, updated, last_update = candidate, candidate_tokens, True, index
+                dynamic, tokens, updated = candidate, candidate_tokens, True
+            last_check = index
         self._state = replace(st, template_dynamic=dynamic, template_tokens=tokens, box=new_box, frame_index=index,
-                              last_update=last_update)
+                              last_check=last_check)
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
         return self._last
 

@@ -99,3 +99,32 @@ def test_base_parity(tmp_path):
     model = well_conditioned(build_model("base", seed=0).eval())
     g1, _ = export_graphs(model, tmp_path / "base.onnx")
     parity(model, g1, seeds=[1, 2])
+
+
+def _export_cli(argv):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "export" / "export_onnx.py"
+    spec = importlib.util.spec_from_file_location("export_onnx", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main(argv)
+
+
+@pytest.mark.parametrize("band, ok", [("0.3,0.8", True), ("0.8,0.3", False), ("0.5", False), ("a,b", False)])
+def test_export_cli_update_band(tmp_path, micro_export, band, ok):
+    from matrack_rt.model import save_checkpoint
+
+    model, _ = micro_export
+    save_checkpoint(tmp_path / "m.pt", model)
+    argv = ["--checkpoint", str(tmp_path / "m.pt"), "--out", str(tmp_path / "out"), "--update-band", band]
+    if not ok:
+        with pytest.raises(SystemExit):
+            _export_cli(argv)
+        assert not (tmp_path / "out").exists()  # nothing half-written
+        return
+    assert _export_cli(argv) == 0
+    for f in ("matrack_micro.onnx", "matrack_micro.ntc.onnx"):
+        props = {p.key: p.value for p in onnx.load(str(tmp_path / "out" / f)).metadata_props}
+        assert (props["matrack_rt.update_low"], props["matrack_rt.update_high"]) == ("0.3", "0.8")
