@@ -22,38 +22,58 @@ python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out runs/edg
 thr=$(python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --dataset otb --root "$dev" \
       --lost-thresholds 0,0.1,0.2,0.3 --json results/ntc_sweep_dev.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
-python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr"
+# the NTC band: the paper's (0.3, 0.8); [0.5, 1] replaced the template on nearly every check (step 4)
+python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr" \
+  --update-band 0.3,0.8
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
 python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
 python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_real.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
-#    low-light model, the held-out synthetic night set (evaluation seeds, never trained on)
+#    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set
+#    (evaluation seeds, never trained on); the previous model re-exported as in step 5
 matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
+for sd in 1 2; do matrack-rt darken data/dev_night_s$sd --dataset otb --root "$dev" --seed $sd; done
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
+python export/export_onnx.py --checkpoint checkpoints/edge_synth.pt --out runs/prev_model --name matrack_edge --lost-threshold 0.1
+python export/quantize.py runs/prev_model/matrack_edge.onnx --int8-dynamic
 for spec in "matrack models/matrack_edge.onnx MATrack-edge" "matrack models/matrack_edge.int8.onnx MATrack-edge-int8" \
+            "matrack runs/prev_model/matrack_edge.int8.onnx MATrack-edge-prev-int8" \
             "nano ../shared/peers/nanotrack_v2 NanoTrackV2" "static - FirstBox"; do
   set -- $spec
   model=(); [ "$2" != "-" ] && model=(--model "$2")
   matrack-rt eval --dataset otb --root "$dev" --tracker "$1" "${model[@]}" --name "$3" --results results/dev --quiet
-  matrack-rt eval --dataset uavdark135 --root data/dev_night --tracker "$1" "${model[@]}" --name "$3" --results results/dev_night --quiet
-  matrack-rt eval --dataset synthetic --root data/synth_night_eval --tracker "$1" "${model[@]}" --name "$3" --results results/synth --workers 2 --quiet
+  matrack-rt eval --dataset synthetic --root data/synth_night_eval --tracker "$1" "${model[@]}" --name "$3" --results results/synth --quiet
+  for sd in 0 1 2; do
+    root=data/dev_night; [ $sd != 0 ] && root=data/dev_night_s$sd
+    matrack-rt eval --dataset uavdark135 --root $root --tracker "$1" "${model[@]}" --name "$3" --results results/dev_night_s$sd --quiet
+  done
 done
-matrack-rt report results/dev --dataset otb --root "$dev" --json results/dev.json
-matrack-rt report results/dev_night --dataset uavdark135 --root data/dev_night --json results/dev_night.json
-matrack-rt report results/synth --dataset synthetic --root data/synth_night_eval --json results/synth.json
+matrack-rt report results/dev --dataset otb --root "$dev" --json benchmarks/results/eval/dev.json
+matrack-rt report results/synth --dataset synthetic --root data/synth_night_eval --json benchmarks/results/eval/synth.json
+matrack-rt report results/dev_night_s0 --dataset uavdark135 --root data/dev_night --json benchmarks/results/eval/dev_night.json
+for sd in 1 2; do
+  matrack-rt report results/dev_night_s$sd --dataset uavdark135 --root data/dev_night_s$sd --json benchmarks/results/eval/dev_night_seed$sd.json
+done
 
-# 4. does the NTC earn its place: updates on / off / the paper's band, same frames
-python benchmarks/ntc_ablation.py models/matrack_edge.onnx --dataset otb --root "$dev" --json benchmarks/results/ntc_dev.json
-python benchmarks/ntc_ablation.py models/matrack_edge.onnx --dataset uavdark135 --root data/dev_night --json benchmarks/results/ntc_dev_night.json
+# 4. does the NTC earn its place: the shipped band, updates off, other bands, same frames
+for v in "" .int8; do
+  python benchmarks/ntc_ablation.py models/matrack_edge$v.onnx --dataset otb --root "$dev" --bands 0.5:1,0.8:1,0.95:1 \
+    --json benchmarks/results/ntc_dev${v/./_}.json
+  python benchmarks/ntc_ablation.py models/matrack_edge$v.onnx --dataset uavdark135 --root data/dev_night --bands 0.5:1,0.8:1,0.95:1 \
+    --json benchmarks/results/ntc_dev_night${v/./_}.json
+done
 
 # 5. speed on a quiet machine, side by side in one run with NanoTrack and the previous shipped model
 #    (edge_patch, from scratch, commit 07808ca: its files are graph format 1, so its committed compact
-#    checkpoint is exported again with today's exporter, lost threshold 0.1 as it shipped)
-python export/export_onnx.py --checkpoint checkpoints/edge_synth.pt --out runs/prev_model --name matrack_edge --lost-threshold 0.1
-python export/quantize.py runs/prev_model/matrack_edge.onnx --int8-dynamic
+#    checkpoint was exported again with today's exporter in step 3, lost threshold 0.1 as it shipped);
+#    --raw-graphs times the session-2 graph (format 1, same architecture) beside today's graph 1
+mkdir -p runs/v1 && git show e6bd71c:models/matrack_edge.int8.onnx > runs/v1/matrack_edge.int8.onnx
+git show e6bd71c:models/matrack_edge.onnx > runs/v1/matrack_edge.onnx
 python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
-  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8,int8s \
-  --backends openvino,openvino-bf16,opencv --profile --json benchmarks/results/fps_cpu_edge_real.json
+  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8 \
+  --backends openvino,openvino-bf16,opencv --profile --configs base,edge \
+  --raw-graphs "format1 int8 (e6bd71c)=runs/v1/matrack_edge.int8.onnx,format1 fp32 (e6bd71c)=runs/v1/matrack_edge.onnx,format2 fp32=models/matrack_edge.onnx" \
+  --json benchmarks/results/fps_cpu_edge_real.json
 python benchmarks/soak.py --model models/matrack_edge.onnx --json benchmarks/results/soak_cpu.json
 rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx   # measured slower: not shipped

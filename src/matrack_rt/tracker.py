@@ -29,8 +29,9 @@ from .errors import (
 from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, rect_from_box
 from .session import ModelMetadata, OnnxModel
 
-# The int8 variant (dynamic int8 MatMuls): on dev/ its AUC is within the fp32 graph's noise
-# (53.6 vs 51.3 as-is, 42.4 vs 40.6 darkened) and it is the fastest variant (models/MODEL_CARD.md).
+# The int8 variant (dynamic int8 MatMuls): on dev/ its AUC is within the measurement's noise of the
+# fp32 graph (52.8 vs 50.2 as-is, 45.1 vs 43.8 darkened, three seeds) and it is the fastest variant
+# (models/MODEL_CARD.md).
 DEFAULT_MODEL_FILE = "matrack_edge.int8.onnx"
 DEFAULT_LOST_THRESHOLD = 0.2
 
