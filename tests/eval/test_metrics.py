@@ -123,4 +123,7 @@ def test_dataset_scores_average_sequences():
     b = ope_scores(np.array([[50, 50, 10, 10.]]), np.array([[0, 0, 10, 10.]]))
     d = dataset_scores([a, b])
     assert d["auc"] == pytest.approx((a["auc"] + b["auc"]) / 2)
+    # standard error of the mean over sequences: |a - b| / 2 for two
+    assert d["auc_sem"] == pytest.approx(abs(a["auc"] - b["auc"]) / 2)
+    assert dataset_scores([a])["auc_sem"] == 0.0
     np.testing.assert_allclose(d["success_curve"], (a["success_curve"] + b["success_curve"]) / 2)

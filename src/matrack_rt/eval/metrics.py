@@ -96,10 +96,14 @@ def ope_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
 
 
 def dataset_scores(per_sequence: list[dict]) -> dict:
-    """Dataset numbers = mean over sequences of the per-sequence values (pysot)."""
+    """Dataset numbers = mean over sequences of the per-sequence values (pysot), and ``auc_sem``, the
+    standard error of that mean AUC over sequences (0 for one sequence): on a handful of sequences one
+    of them flipping moves the mean by several points, and the SEM says how far to trust a gap."""
     if not per_sequence:
         raise InvalidBoxError("no sequences to average")
     out = {k: float(np.mean([s[k] for s in per_sequence])) for k in ("auc", "precision", "norm_precision")}
+    aucs = np.array([s["auc"] for s in per_sequence], float)
+    out["auc_sem"] = float(aucs.std(ddof=1) / np.sqrt(len(aucs))) if len(aucs) > 1 else 0.0
     for k in ("success_curve", "precision_curve", "norm_precision_curve"):
         out[k] = np.mean([s[k] for s in per_sequence], axis=0)
     return out

@@ -130,10 +130,10 @@ def report(results: str | Path, dataset: str, root: str | Path, sequences: list[
 
 def format_table(dataset: str, table: dict[str, dict]) -> str:
     """The paper's columns (x100), one row per tracker."""
-    lines = [f"{dataset}", f"{'Tracker':<24}{'P':>7}{'P_norm':>8}{'AUC':>7}{'FPS':>9}"]
+    lines = [f"{dataset}", f"{'Tracker':<26}{'P':>7}{'P_norm':>8}{'AUC':>7}{'±SEM':>7}{'FPS':>11}"]
     for name, s in sorted(table.items(), key=lambda kv: -kv[1]["auc"]):
-        lines.append(f"{name:<24}{100 * s['precision']:>7.1f}{100 * s['norm_precision']:>8.1f}"
-                     f"{100 * s['auc']:>7.1f}{s['fps']:>9.1f}")
+        lines.append(f"{name:<26}{100 * s['precision']:>7.1f}{100 * s['norm_precision']:>8.1f}"
+                     f"{100 * s['auc']:>7.1f}{100 * s.get('auc_sem', 0.0):>7.1f}{s['fps']:>11.1f}")
     return "\n".join(lines)
 
 
