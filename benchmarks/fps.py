@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from matrack_rt import OnnxModel, Tracker, default_model_path
+from matrack_rt import ModelFileError, OnnxModel, Tracker, default_model_path
 from matrack_rt.geometry import crop, crop_info, decode_peak
 from matrack_rt.graph_io import ntc_path_for
 
@@ -79,9 +79,6 @@ class TimedBackend:
         out = self.inner.run_ntc(st, dt, zs, zd)
         self.ntc.append(time.perf_counter() - t)
         return out
-
-    def encode_templates(self, zs, zd):  # at init only: not a per-frame cost
-        return self.inner.encode_templates(zs, zd)
 
 
 def random_feeds(sess: ort.InferenceSession, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -291,11 +288,11 @@ def ablations(path: Path, frames, box, threads: int, n: int) -> dict:
         y = cv2.cvtColor(x, cv2.COLOR_BGR2RGB).astype(np.float32)
         np.ascontiguousarray(((y - mean) * inv).transpose(2, 0, 1)[None])
     out["numpy_normalize_search_ms"] = 1000 * (time.perf_counter() - t) / n
-    # The NTC graph on every frame instead of only when an update is possible.
+    # The NTC graph (which also encodes the candidate template) on every frame instead of every 10th.
     every = bench_tracker(om, frames, box, n, 10, min_update_interval=1)
     default = bench_tracker(om, frames, box, n, 10)
     out["fps_ntc_every_frame"] = every["fps"]
-    out["fps_ntc_when_update_possible"] = default["fps"]
+    out["fps_ntc_every_10_frames"] = default["fps"]
     return out
 
 
@@ -392,10 +389,13 @@ def main(argv: list[str] | None = None) -> int:
                 return path.with_name(path.name[: -len(suffix + ".onnx")] + ".onnx"), v
         return path, "fp32"
 
-    model, given_variant = split_variant(args.model or default_model_path())
-    shipped, shipped_variant = split_variant(default_model_path())
-    # what Tracker() loads: the shipped default file's variant when this is the shipped model
-    default_variant = shipped_variant if model.resolve() == shipped.resolve() else given_variant
+    model, default_variant = split_variant(args.model or default_model_path())
+    try:  # what Tracker() loads: the shipped default file's variant when this is the shipped model
+        shipped, shipped_variant = split_variant(default_model_path())
+        if model.resolve() == shipped.resolve():
+            default_variant = shipped_variant
+    except ModelFileError:  # no shipped model in this install: the file given is what a user loads
+        pass
     frames, box, source = load_frames(args)
     threads = [None if t == "default" else int(t) for t in args.threads.split(",")]
     spins = [{"on": True, "off": False}[v] for v in args.spin.split(",")]
@@ -516,7 +516,8 @@ def main(argv: list[str] | None = None) -> int:
         # same weights): the before/after of a graph change, per frame, at each thread count
         pairs = [item.split("=", 1) for item in args.raw_graphs.split(",")]
         pairs = [("graph1", p[0]) if len(p) == 1 else p for p in pairs]
-        pairs.append(("shipped " + str(variants.get("int8", model).name), str(variants.get("int8", model))))
+        this = variants.get("int8", model)
+        pairs.append((f"this model {this.name}", str(this)))
         report["raw_graph1_p50_ms"] = {
             f"{label} t{t}": _graph1_latency(Path(path), t, ort.GraphOptimizationLevel.ORT_ENABLE_ALL, args.frames)
             for t in sorted({t for t in threads if t} or {1}) for label, path in pairs}

@@ -22,12 +22,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from fps import percentiles  # noqa: E402  (the same statistics as the CPU benchmark)
 from matrack_rt.model import build_model, count_parameters, load_checkpoint  # noqa: E402
 from matrack_rt.model.matrack import count_graph_flops  # noqa: E402
 
@@ -49,9 +50,8 @@ def _time(fn, device: torch.device, n: int, warmup: int) -> dict:
         fn()
         _sync(device)
         ts.append(time.perf_counter() - t)
-    a = np.asarray(ts) * 1000
-    return {"p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
-            "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean()), "fps": float(1000 / a.mean())}
+    row = percentiles(ts)
+    return {**row, "fps": 1000 / row["mean_ms"]}
 
 
 def bench(model, device: torch.device, dtype: str, mode: str, frames: int, warmup: int, seed: int = 0) -> dict:

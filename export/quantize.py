@@ -63,8 +63,6 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str
         def run_ntc(self, st, dt, zs, zd):
             return base.run_ntc(st, dt, zs, zd)
 
-        def encode_templates(self, zs, zd):
-            return base.encode_templates(zs, zd)
 
     if dataset:
         import cv2

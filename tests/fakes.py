@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
+from matrack_rt.config import MATrackConfig
 from matrack_rt.session import ModelMetadata
 
 
 def fake_metadata(search=64, template=32, feat=4, low=0.5, high=1.0) -> ModelMetadata:
+    # a configuration only for the token shapes of graph 2's placeholder inputs at init
+    config = MATrackConfig("fake", search_size=search, template_size=template, embed_dim=8, depth=1, num_heads=1,
+                           mhb_heads=1, aktg_hidden=4, head_channels=(4, 4, 4, 4), ntc_dim=4)
     return ModelMetadata(
         role="backbone_head", model_id="fake", config_name="fake", search_size=search,
         template_size=template, search_factor=4.0, template_factor=2.0, output_stride=search // feat,
         feat_size=feat, update_low=low, update_high=high, precision="fp32", exporter_version="test",
-        lost_threshold=None, props={},
+        lost_threshold=None, props={"matrack_rt.config": json.dumps(config.to_dict())},
     )
 
 
@@ -25,6 +31,7 @@ class ScriptedBackend:
         self.script = list(script)
         self.calls = 0
         self.ntc_calls = 0
+        self.candidates = []  # the dynamic-template crops graph 2 was given
         self.feat = feat
         self._conf = 0.9
 
@@ -45,9 +52,11 @@ class ScriptedBackend:
 
     def run_ntc(self, search_tokens, dynamic_tokens, template_static, template_dynamic):
         self.ntc_calls += 1
-        return self._conf, self.encode_templates(template_static, template_dynamic)
+        self.candidates.append(template_dynamic)
+        return self._conf, self.encode(template_static, template_dynamic)
 
-    def encode_templates(self, template_static, template_dynamic):
+    @staticmethod
+    def encode(template_static, template_dynamic):
         """Tokens that tell the two crops apart: per-channel means of each."""
         assert template_static.shape == template_dynamic.shape == (1, 32, 32, 3)
         means = [c.reshape(-1, 3).mean(axis=0) for c in (template_static, template_dynamic)]

@@ -8,6 +8,7 @@ from matrack_rt import ModelFileError, ModelMismatchError, OnnxModel, Tracker
 from matrack_rt.backends import OpenCVDnnBackend, OpenVINOBackend, make_backend
 from matrack_rt.errors import ConfigError
 from matrack_rt.graph_io import GRAPH1_OUTPUTS
+from matrack_rt.session import encode_templates
 from matrack_rt.synth import SceneConfig, make_sequence
 
 
@@ -35,7 +36,7 @@ def test_graph_parity_with_onnxruntime(make, fixture, request):
         rng = np.random.default_rng()
         zs, zd = (rng.integers(0, 256, (1, m.template_size, m.template_size, 3), dtype=np.uint8) for _ in range(2))
         x = rng.integers(0, 256, (1, m.search_size, m.search_size, 3), dtype=np.uint8)
-        ta, tb = ref.encode_templates(zs, zd), other.encode_templates(zs, zd)
+        ta, tb = encode_templates(ref, zs, zd), encode_templates(other, zs, zd)
         assert np.abs(ta - tb).max() / max(1.0, np.abs(ta).max()) <= 1e-3
         a, b = ref.run_graph1(ta, x), other.run_graph1(ta, x)
         for name in GRAPH1_OUTPUTS:

@@ -5,7 +5,7 @@ import pytest
 
 from matrack_rt import MATrackError, ModelFileError, ModelMismatchError, OnnxModel, Tracker
 from matrack_rt.graph_io import ntc_path_for
-from matrack_rt.session import default_providers
+from matrack_rt.session import default_providers, encode_templates
 
 onnx = pytest.importorskip("onnx")
 
@@ -107,14 +107,14 @@ def test_sessions_run_on_random_inputs(micro_export, rng):
     _, g1 = micro_export
     m = OnnxModel(g1)
     t = (rng.random((1, 32, 32, 3)) * 255).astype(np.uint8)
-    tokens = m.encode_templates(t, t)
+    tokens = encode_templates(m, t, t)
     assert tokens.shape == m.metadata.token_shapes["template_tokens"] and tokens.dtype == np.float32
     out = m.run_graph1(tokens, (rng.random((1, 64, 64, 3)) * 255).astype(np.uint8))
     assert out["score_map"].shape == (1, 1, 4, 4)
     t2 = (rng.random((1, 32, 32, 3)) * 255).astype(np.uint8)
     conf, tokens2 = m.run_ntc(out["search_tokens"], out["dynamic_tokens"], t, t2)
     assert 0 < conf < 1 and tokens2.shape == tokens.shape
-    np.testing.assert_array_equal(m.encode_templates(t, t2), tokens2)  # the same encoding either way
+    np.testing.assert_array_equal(encode_templates(m, t, t2), tokens2)  # the same encoding either way
     assert np.abs(tokens2 - tokens).max() > 1e-4  # and it depends on the dynamic crop
 
 

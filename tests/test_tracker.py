@@ -148,7 +148,7 @@ def test_ntc_update_rule_band_and_interval(rng):
     # frame 2: 0.2 below the band; frame 4: 0.9 above it; frame 6: 0.6 -> update; frame 8: 0.9
     assert [r.frame_index for r in results if r.template_updated] == [6]
     assert [results[i - 1].confidence for i in checked] == pytest.approx([0.2, 0.9, 0.6, 0.9])
-    assert backend.ntc_calls == len(checked)
+    assert backend.ntc_calls == 1 + len(checked)  # + the init run, which only encodes the templates
 
 
 def test_default_band_updates_on_high_confidence_and_template_changes(rng):
@@ -156,14 +156,16 @@ def test_default_band_updates_on_high_confidence_and_template_changes(rng):
     backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.95)] * 12)
     t = Tracker(backend, min_update_interval=10)
     t.init(f, (60, 40, 20, 20))
-    before = t._state.template_dynamic.copy()
+    before = t._state.template_static.copy()
     tokens_before = t._state.template_tokens.copy()
+    np.testing.assert_array_equal(tokens_before, backend.encode(before, before))  # dynamic = static at init
     results = [t.track(f) for _ in range(12)]
     assert [r.frame_index for r in results if r.template_updated] == [10]
-    assert not np.array_equal(before, t._state.template_dynamic)
+    candidate = backend.candidates[-1]  # the crop at frame 10's box
+    assert not np.array_equal(before, candidate)
     np.testing.assert_array_equal(t._state.template_static, before)  # the static one never changes
     # graph 1 now runs on the tokens of (static, new dynamic), as graph 2 encoded them
-    np.testing.assert_array_equal(t._state.template_tokens, backend.encode_templates(before, t._state.template_dynamic))
+    np.testing.assert_array_equal(t._state.template_tokens, backend.encode(before, candidate))
     assert not np.array_equal(tokens_before, t._state.template_tokens)
     np.testing.assert_array_equal(backend.last_tokens, t._state.template_tokens)  # frames 11, 12 used them
 
@@ -173,12 +175,12 @@ def test_template_updates_off_never_runs_the_ntc(rng):
     backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.95)] * 25)
     t = Tracker(backend, min_update_interval=1, template_updates=False)
     t.init(f, (60, 40, 20, 20))
-    before = t._state.template_dynamic.copy()
+    before = t._state.template_static.copy()
     results = [t.track(f) for _ in range(25)]
-    assert not any(r.template_updated for r in results) and backend.ntc_calls == 0
+    assert not any(r.template_updated for r in results)
+    assert backend.ntc_calls == 1  # the init run (template encoding) only
     assert all(np.isnan(r.confidence) for r in results)
-    np.testing.assert_array_equal(before, t._state.template_dynamic)
-    np.testing.assert_array_equal(backend.last_tokens, backend.encode_templates(before, before))
+    np.testing.assert_array_equal(backend.last_tokens, backend.encode(before, before))  # never replaced
 
 
 @pytest.mark.parametrize(

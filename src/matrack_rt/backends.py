@@ -20,7 +20,9 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError, ModelFileError, ModelMismatchError
-from .graph_io import GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, ntc_path_for
+from .graph_io import (
+    GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
+)
 from .session import ModelMetadata, read_metadata
 
 BACKENDS = ("onnxruntime", "openvino", "opencv")
@@ -76,9 +78,6 @@ class OpenCVDnnBackend:
         conf, tokens = self._g2.forward(list(GRAPH2_OUTPUTS))
         return float(conf.reshape(-1)[0]), tokens
 
-    def encode_templates(self, template_static, template_dynamic) -> np.ndarray:
-        return self.run_ntc(*self.metadata.zero_tokens(), template_static, template_dynamic)[1]
-
 
 class OpenVINOBackend:
     """Both graphs compiled by OpenVINO for its CPU plugin, at an explicit precision."""
@@ -121,9 +120,6 @@ class OpenVINOBackend:
                                                         template_dynamic))))
         conf, tokens = (res[o] for o in self._out2)
         return float(np.asarray(conf).reshape(-1)[0]), np.array(tokens)
-
-    def encode_templates(self, template_static, template_dynamic) -> np.ndarray:
-        return self.run_ntc(*self.metadata.zero_tokens(), template_static, template_dynamic)[1]
 
 
 def make_backend(kind: str, path, **options):

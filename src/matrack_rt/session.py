@@ -114,10 +114,9 @@ def default_intra_op_threads(props: dict[str, str]) -> int:
     recommendation (``matrack_rt.intra_op_threads`` in its metadata), else 0 (all cores).
 
     Measured with benchmarks/fps.py on the 2-core development machines, the edge tracker was
-    faster on 1 thread on one day's Intel Xeon (the previous session) and on 2 threads on another
-    day's AMD EPYC (this session: 195 vs 134 FPS fp32, 250 vs 191 int8): no rule by graph size
-    holds across machines, so the default stays onnxruntime's and ``matrack-rt calibrate`` measures
-    the machine at hand.
+    faster on 1 thread on one day's Intel Xeon and on 2 threads on another day's AMD EPYC (fp32, 2 vs
+    1 threads: 195 vs 134 FPS, later 280 vs 183): no rule holds across machines, so the default stays
+    onnxruntime's and ``matrack-rt calibrate`` measures the machine at hand.
     """
     if "matrack_rt.intra_op_threads" in props:
         try:
@@ -170,8 +169,8 @@ class OnnxModel:
         intra_op_threads: graph-1 threads; ``None`` (default) = this machine's calibration
             (``matrack-rt calibrate``, a ``<name>.threads.json`` beside the model for this model id
             and core count), else :func:`default_intra_op_threads` (the model's recommendation,
-            else all cores); 0 = all cores. The NTC graph (a few MFLOPs) always runs on
-            one thread.
+            else all cores); 0 = all cores. Graph 2 (NTC + template encoding, every 10th frame at
+            most) runs on one thread.
         spin: let idle intra-op threads spin (onnxruntime's default) or sleep; ``None`` = the
             calibration's choice, else spin.
     """
@@ -254,13 +253,15 @@ class OnnxModel:
         })
         return float(conf.reshape(-1)[0]), tokens
 
-    def encode_templates(self, template_static: np.ndarray, template_dynamic: np.ndarray) -> np.ndarray:
-        """Template tokens of a crop pair (at init: no tokens exist yet, so the NTC part gets zeros)."""
-        return self.run_ntc(*self.metadata.zero_tokens(), template_static, template_dynamic)[1]
-
     @property
     def active_providers(self) -> list[str]:
         return self._g1.get_providers()
+
+
+def encode_templates(backend, template_static: np.ndarray, template_dynamic: np.ndarray) -> np.ndarray:
+    """Template tokens of a crop pair from any backend's graph 2. Used at init, when no search tokens
+    exist yet: the NTC inputs get zeros and its confidence is ignored."""
+    return backend.run_ntc(*backend.metadata.zero_tokens(), template_static, template_dynamic)[1]
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, str]:

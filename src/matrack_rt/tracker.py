@@ -27,7 +27,7 @@ from .errors import (
     NotInitializedError,
 )
 from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, rect_from_box
-from .session import ModelMetadata, OnnxModel
+from .session import ModelMetadata, OnnxModel, encode_templates
 
 # The int8 variant (dynamic int8 MatMuls): on dev/ its AUC is within the measurement's noise of the
 # fp32 graph (52.8 vs 50.2 as-is, 45.1 vs 43.8 darkened, three seeds) and it is the fastest variant
@@ -62,8 +62,6 @@ class Backend(Protocol):
     def run_ntc(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray, template_static: np.ndarray,
                 template_dynamic: np.ndarray) -> tuple[float, np.ndarray]: ...
 
-    def encode_templates(self, template_static: np.ndarray, template_dynamic: np.ndarray) -> np.ndarray: ...
-
 
 @dataclass(frozen=True)
 class TrackResult:
@@ -94,9 +92,8 @@ class TrackResult:
 
 @dataclass(frozen=True)
 class _State:
-    template_static: np.ndarray  # (1, T, T, 3) uint8
-    template_dynamic: np.ndarray
-    template_tokens: np.ndarray  # (1, N_t, C) float32: graph 2's encoding of the two crops above
+    template_static: np.ndarray  # (1, T, T, 3) uint8: graph 2 re-encodes it with each candidate
+    template_tokens: np.ndarray  # (1, N_t, C) float32: graph 2's encoding of (static, dynamic template)
     box: np.ndarray  # (4,) float64 x, y, w, h
     frame_index: int
     last_check: int  # frame of the last NTC run (or of init)
@@ -162,8 +159,8 @@ class Tracker:
             CPU), all cores for big ones; 0 = all cores.
         hanning: multiply the score map by a Hanning window before taking the peak.
         update_band: NTC band ``(low, high)``; the dynamic template is replaced when
-            low <= s_c <= high. Default: the model's metadata (0.5, 1.0); the paper's literal
-            band is ``(0.3, 0.8)``.
+            low <= s_c <= high. Default: the model's metadata (the shipped model: the paper's
+            (0.3, 0.8); the configuration default is (0.5, 1.0)).
         min_update_interval: frames between two NTC runs, and so between two template updates
             (>= 1). Counted from the last run, accepted or not: graph 2 also encodes the candidate
             template, so it is not run on every frame while the confidence stays out of the band.
@@ -183,7 +180,7 @@ class Tracker:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
             model = OnnxModel(model, ntc_model, providers=providers, intra_op_threads=intra_op_threads)
-        elif not all(hasattr(model, a) for a in ("run_graph1", "run_ntc", "encode_templates", "metadata")):
+        elif not all(hasattr(model, a) for a in ("run_graph1", "run_ntc", "metadata")):
             raise ModelFileError(f"model must be a path, an OnnxModel or a backend, got {type(model).__name__}")
         self.model: Backend = model
         meta = model.metadata
@@ -221,8 +218,8 @@ class Tracker:
         template = self._template(img, b)  # centred on the box as given, even if it leaves the frame
         h, w = img.shape[:2]
         state_box = clip_box(b, w, h, self.clip_margin)
-        tokens = self.model.encode_templates(template, template)  # the dynamic template starts as the static one
-        self._state = _State(template, template, tokens, state_box, 0, 0, (h, w))
+        tokens = encode_templates(self.model, template, template)  # the dynamic template starts as the static one
+        self._state = _State(template, tokens, state_box, 0, 0, (h, w))
         self._last = TrackResult(tuple(float(v) for v in state_box), 1.0, math.nan, False, True, 0)
 
     def track(self, frame: np.ndarray) -> TrackResult:
@@ -248,7 +245,7 @@ class Tracker:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
             new_box = clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
         confidence, updated, last_check = math.nan, False, st.last_check
-        dynamic, tokens = st.template_dynamic, st.template_tokens
+        tokens = st.template_tokens
         if ok and self.template_updates and index - st.last_check >= self.min_update_interval:
             # graph 2 scores the current dynamic template and encodes the candidate in one run
             candidate = self._template(img, new_box)
@@ -256,10 +253,9 @@ class Tracker:
                                                               st.template_static, candidate)
             low, high = self.update_band
             if low <= confidence <= high:
-                dynamic, tokens, updated = candidate, candidate_tokens, True
+                tokens, updated = candidate_tokens, True
             last_check = index
-        self._state = replace(st, template_dynamic=dynamic, template_tokens=tokens, box=new_box, frame_index=index,
-                              last_check=last_check)
+        self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check)
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
         return self._last
 

@@ -83,8 +83,9 @@ class MultiscaleHierarchyBlender(nn.Module):
 
     Interpretation: one CA module for the four template fusions (Zs<-Zd, Zd<-Zs, Zso<-Zdo,
     Zdo<-Zso) and one for the two search alignments (X<-Z, Xo<-Zo); the paper writes a single
-    Phi_CA for all of them. The four fusions run as one masked call on the 4 template groups, the two alignments as another
-    (``group_bias``): the same numbers as six separate calls, with far fewer graph nodes.
+    Phi_CA for all of them. The four fusions run as one masked call on the 4 template groups, the two
+    alignments as another (``group_bias``): the same numbers as six separate calls, fewer graph nodes.
+    The fusion needs no search frame, so it is its own method (graph 2); the alignment runs per frame.
     """
 
     def __init__(self, dim: int, heads: int, sizes: tuple[int, int, int, int, int, int]) -> None:
@@ -114,11 +115,6 @@ class MultiscaleHierarchyBlender(nn.Module):
         f_r = self.search_alignment(torch.cat([x, x_o], dim=1), f_t, self.alignment_bias)
         n_x = x.shape[1]
         return f_r[:, :n_x], f_r[:, n_x:]
-
-    def forward(self, x, x_o, z_s, z_d, z_so, z_do) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(F_R, F_Ro, [F_Z, F_Zo])."""
-        f_t = self.fuse_templates(z_s, z_d, z_so, z_do)
-        return (*self.align_search(x, x_o, f_t), f_t)
 
 
 class AdaptiveKeyTokenGate(nn.Module):

@@ -24,8 +24,5 @@ class TorchBackend:
     @torch.no_grad()
     def run_ntc(self, search_tokens, dynamic_tokens, template_static, template_dynamic) -> tuple[float, np.ndarray]:
         conf = self.net.confidence(torch.from_numpy(search_tokens), torch.from_numpy(dynamic_tokens))
-        return float(conf[0, 0]), self.encode_templates(template_static, template_dynamic)
-
-    @torch.no_grad()
-    def encode_templates(self, template_static, template_dynamic) -> np.ndarray:
-        return self.net.encode_templates(torch.from_numpy(template_static), torch.from_numpy(template_dynamic)).numpy()
+        tokens = self.net.encode_templates(torch.from_numpy(template_static), torch.from_numpy(template_dynamic))
+        return float(conf[0, 0]), tokens.numpy()
