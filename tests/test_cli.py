@@ -2,9 +2,11 @@ import subprocess
 import sys
 
 import cv2
+import numpy as np
 import pytest
 
 from matrack_rt.cli import main
+from matrack_rt.errors import MATrackError
 from matrack_rt.synth import SceneConfig, make_sequence, write_dataset
 
 SMALL = SceneConfig(width=160, height=120, backgrounds="procedural")
@@ -118,3 +120,43 @@ def test_opencv_mil_runs_through_the_runner(tmp_path):
 def test_console_script_entry_point():
     out = subprocess.run([sys.executable, "-m", "matrack_rt.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "demo" in out.stdout and "track" in out.stdout
+
+
+def test_restarts_score_each_sequence_as_the_mean_of_its_segments(tmp_path, capsys):
+    from matrack_rt.eval.datasets import load_dataset, restart_segments
+    from matrack_rt.eval.metrics import ope_scores
+    from matrack_rt.eval.runner import report, results_folder
+
+    root, results = tmp_path / "night", tmp_path / "results"
+    write_dataset(root, 2, 8, cfg=SMALL)
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--tracker", "static",
+                 "--results", str(results), "--restarts", "3", "--quiet"]) == 0
+    assert "3 restarts per sequence" in capsys.readouterr().out
+    seqs = load_dataset("synthetic", root)
+    folder = results_folder(results, "synthetic", 3) / "FirstBox"
+    expected = []
+    for seq in seqs:
+        segs = restart_segments(seq, 3)
+        assert len(segs) == 3
+        aucs = []
+        for seg in segs:
+            boxes = np.loadtxt(folder / f"{seg.name}.txt", delimiter=",", ndmin=2)
+            assert len(boxes) == len(seg)
+            np.testing.assert_allclose(boxes, np.tile(seg.ground_truth[0], (len(seg), 1)), atol=1e-3)
+            aucs.append(ope_scores(boxes, seg.ground_truth)["auc"])
+        expected.append(np.mean(aucs))
+    table = report(results, "synthetic", root, restarts=3)
+    assert table["FirstBox"]["auc"] == pytest.approx(np.mean(expected))
+    # the spread is over sequences (two: |a - b| / 2), not over the six runs
+    assert table["FirstBox"]["auc_sem"] == pytest.approx(abs(expected[0] - expected[1]) / 2)
+    assert table["FirstBox"]["restarts"] == 3
+    # OPE results are kept apart: asking for them when only restart runs exist names the folder
+    with pytest.raises(MATrackError, match="restarts=1"):
+        report(results, "synthetic", root)
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "two"])
+def test_restarts_must_be_a_positive_integer(value, tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["report", str(tmp_path), "--dataset", "otb", "--root", str(tmp_path), "--restarts", value])
+    assert "integer >= 1" in capsys.readouterr().err

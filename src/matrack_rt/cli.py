@@ -23,6 +23,16 @@ def _parse_box(text: str) -> tuple[float, float, float, float]:
         raise argparse.ArgumentTypeError(f"--box values must be numbers, got {text!r}") from exc
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 class MATrackErrorCLI(MATrackError, OSError):
     """A source or output the command line cannot use."""
 
@@ -91,8 +101,9 @@ def cmd_eval(args) -> int:
     from .eval.trackers import TrackerSpec
 
     spec = TrackerSpec(args.tracker, args.model, args.name)
-    out = run_dataset(spec, args.dataset, args.root, args.results, args.sequences, args.workers, not args.quiet)
-    table = report(args.results, args.dataset, args.root, args.sequences, [out.name])
+    out = run_dataset(spec, args.dataset, args.root, args.results, args.sequences, args.workers, not args.quiet,
+                      args.restarts)
+    table = report(args.results, args.dataset, args.root, args.sequences, [out.name], args.restarts)
     print(format_table(args.dataset, table))
     return 0
 
@@ -100,7 +111,7 @@ def cmd_eval(args) -> int:
 def cmd_report(args) -> int:
     from .eval.runner import format_table, report, save_plots
 
-    table = report(args.results, args.dataset, args.root, args.sequences, args.trackers)
+    table = report(args.results, args.dataset, args.root, args.sequences, args.trackers, args.restarts)
     print(format_table(args.dataset, table))
     if args.json:
         Path(args.json).write_text(json.dumps(
@@ -242,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--results", default="results", help="results folder")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--restarts", type=_positive_int, default=1,
+                   help="run each sequence this many times from later start frames (temporal robustness, "
+                        "a steadier read than one run; 1 = OPE)")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("report", help="score result files (ours and others') for a dataset")
@@ -250,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--root", required=True)
     p.add_argument("--sequences", nargs="*")
     p.add_argument("--trackers", nargs="*", help="only these tracker folders")
+    p.add_argument("--restarts", type=_positive_int, default=1, help="score the runs made with eval --restarts K")
     p.add_argument("--json", help="also write the table (with curves) as JSON")
     p.add_argument("--plots", help="write success/precision PNGs to this folder (needs matplotlib)")
     p.set_defaults(func=cmd_report)

@@ -128,3 +128,44 @@ def test_sequence_filter(tmp_path):
     assert [s.name for s in load_dataset("uavdark135", tmp_path, ["seqB"])] == ["seqB"]
     with pytest.raises(DatasetError, match="not found"):
         load_dataset("uavdark135", tmp_path, ["seqZ"])
+
+
+def _seq(n, invisible=()):
+    from matrack_rt.eval.datasets import Sequence
+
+    gt = np.tile([10.0, 20.0, 30.0, 40.0], (n, 1)) + np.arange(n)[:, None]
+    vis = np.ones(n, bool)
+    vis[list(invisible)] = False
+    return Sequence("s", [f"f{i}.jpg" for i in range(n)], gt, vis)
+
+
+@pytest.mark.parametrize("n, restarts, invisible, starts", [
+    (11, 1, (), None),              # OPE: the sequence itself
+    (11, 3, (), [0, 2, 5]),         # evenly over the first half: 0, 2.5 -> 2, 5
+    (11, 6, (), [0, 1, 2, 3, 4, 5]),
+    (11, 3, (2, 3), [0, 4, 5]),     # a start on an invisible frame moves to the next valid one
+    (11, 3, (0,), [1, 2, 5]),       # even the first, when the first frame has no box
+    (3, 5, (), [0, 1]),             # duplicates after rounding are dropped
+    (4, 3, (1, 2, 3), [0]),         # no valid frame after the nominal starts: those runs are left out
+])
+def test_restart_segments_start_where_expected(n, restarts, invisible, starts):
+    from matrack_rt.eval.datasets import restart_segments
+
+    seq = _seq(n, invisible)
+    segs = restart_segments(seq, restarts)
+    if starts is None:
+        assert segs == [seq]
+        return
+    assert [s.name for s in segs] == [f"s@{k}" for k in starts]
+    for seg, k in zip(segs, starts):
+        assert seg.frames == seq.frames[k:]  # runs to the end of the sequence
+        np.testing.assert_array_equal(seg.ground_truth, seq.ground_truth[k:])
+        assert seg.valid_mask()[0]  # every run starts on a frame with a box
+
+
+@pytest.mark.parametrize("restarts, fraction", [(0, 0.5), (-2, 0.5), (2.5, 0.5), (3, 1.0), (3, -0.1)])
+def test_restart_segments_reject_bad_arguments(restarts, fraction):
+    from matrack_rt.eval.datasets import restart_segments
+
+    with pytest.raises(DatasetError, match="restarts|max_start_fraction"):
+        restart_segments(_seq(5), restarts, fraction)

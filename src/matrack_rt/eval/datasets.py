@@ -197,6 +197,30 @@ READERS = {
 }
 
 
+def restart_segments(seq: Sequence, restarts: int, max_start_fraction: float = 0.5) -> list[Sequence]:
+    """OTB's temporal robustness evaluation (TRE), in our reading: ``restarts`` runs of the tracker
+    on one sequence, each started on a later frame and run to the end. The nominal starts are spread
+    evenly over the first ``max_start_fraction`` of the sequence (OTB spreads 20 over all of it; we keep
+    every segment at least half the sequence long so none is a trivial few frames), each moved forward
+    to the next frame with a valid box. One tracking run is chaotic (a 1e-6 change in the numbers can
+    flip a sequence); the mean over restarts is a steadier read of the same frames. Segment names are
+    ``<seq>@<start>`` (0-based start frame); ``restarts=1`` is OPE, the sequence itself."""
+    if not isinstance(restarts, int) or restarts < 1:
+        raise DatasetError(f"restarts must be an int >= 1, got {restarts!r}")
+    if not 0 <= max_start_fraction < 1:
+        raise DatasetError(f"max_start_fraction must be in [0, 1), got {max_start_fraction!r}")
+    if restarts == 1:
+        return [seq]
+    valid = np.flatnonzero(seq.valid_mask())
+    last = int(max_start_fraction * (len(seq) - 1))
+    starts: list[int] = []
+    for nominal in np.linspace(0, last, restarts).round().astype(int):
+        after = valid[valid >= nominal]
+        if len(after) and after[0] < len(seq) - 1 and int(after[0]) not in starts:  # >= 2 frames to track
+            starts.append(int(after[0]))
+    return [Sequence(f"{seq.name}@{k}", seq.frames[k:], seq.ground_truth[k:], seq.visible[k:]) for k in starts]
+
+
 def load_dataset(name: str, root: str | Path, sequences: list[str] | None = None) -> list[Sequence]:
     """All sequences of a dataset (optionally only those named in ``sequences``)."""
     key = name.lower().replace("-", "").replace("_", "")

@@ -3,6 +3,8 @@
 Results: ``<results>/<dataset>/<tracker>/<seq>.txt`` (one ``x,y,w,h`` per frame, comma separated; the
 first line is the given box) and ``<seq>_time.txt`` (seconds per frame). A sequence whose result
 file exists is skipped, so an interrupted run resumes. Files are written whole or not at all.
+With ``restarts`` K > 1 (temporal robustness, ``datasets.restart_segments``) the results go to
+``<results>/<dataset>_restarts<K>/<tracker>/<seq>@<start>.txt``, one file per segment.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import cv2
 import numpy as np
 
 from ..errors import DatasetError
-from .datasets import Sequence, load_dataset, read_boxes
+from .datasets import Sequence, load_dataset, read_boxes, restart_segments
 from .metrics import dataset_scores, ope_scores
 from .trackers import TrackerSpec
 
@@ -60,11 +62,18 @@ def _run_one(spec: TrackerSpec, seq: Sequence, out_dir: str, threads: int) -> st
     return seq.name
 
 
+def results_folder(results: str | Path, dataset: str, restarts: int = 1) -> Path:
+    """``<results>/<dataset>`` for OPE, ``<results>/<dataset>_restarts<K>`` for K restarts."""
+    return Path(results) / (dataset if restarts == 1 else f"{dataset}_restarts{restarts}")
+
+
 def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str | Path,
-                sequences: list[str] | None = None, workers: int = 1, progress: bool = True) -> Path:
-    """Run ``spec`` on every (remaining) sequence; returns the tracker's result folder."""
-    seqs = load_dataset(dataset, root, sequences)
-    out = Path(results) / dataset / spec.display_name
+                sequences: list[str] | None = None, workers: int = 1, progress: bool = True,
+                restarts: int = 1) -> Path:
+    """Run ``spec`` on every (remaining) sequence, or on each sequence's ``restarts`` segments;
+    returns the tracker's result folder."""
+    seqs = [seg for s in load_dataset(dataset, root, sequences) for seg in restart_segments(s, restarts)]
+    out = results_folder(results, dataset, restarts) / spec.display_name
     out.mkdir(parents=True, exist_ok=True)
     todo = [s for s in seqs if not (out / f"{s.name}.txt").is_file()]
     bar = None
@@ -93,44 +102,58 @@ def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str 
     return out
 
 
-def score_results(result_dir: str | Path, seqs: list[Sequence]) -> dict:
+def _mean_scores(scores: list[dict]) -> dict:
+    return {k: (np.mean([s[k] for s in scores], axis=0) if isinstance(scores[0][k], np.ndarray)
+                else float(np.mean([s[k] for s in scores]))) for k in scores[0]}
+
+
+def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 1) -> dict:
     """Dataset scores of one tracker's result folder (missing sequences are an error), with FPS
-    from the time files when present (frames / total seconds, init frame excluded)."""
+    from the time files when present (frames / total seconds, init frame excluded). With restarts,
+    a sequence's numbers are the mean over its segments, so every sequence still weighs the same
+    and ``auc_sem`` stays a spread over sequences."""
     result_dir = Path(result_dir)
     per_seq, frames, seconds = [], 0, 0.0
-    for s in seqs:
-        path = result_dir / f"{s.name}.txt"
-        if not path.is_file():
-            raise DatasetError(f"no result for sequence {s.name!r} in {result_dir}")
-        pred = read_boxes(path)
-        if len(pred) != len(s):
-            raise DatasetError(f"{path}: {len(pred)} boxes for {len(s)} frames")
-        per_seq.append(ope_scores(pred, s.ground_truth))
-        tpath = result_dir / f"{s.name}_time.txt"
-        if tpath.is_file():
-            t = np.loadtxt(tpath, ndmin=1)
-            frames += len(t) - 1
-            seconds += float(t[1:].sum())
+    for seq in seqs:
+        per_segment = []
+        for s in restart_segments(seq, restarts):
+            path = result_dir / f"{s.name}.txt"
+            if not path.is_file():
+                raise DatasetError(f"no result for sequence {s.name!r} in {result_dir}")
+            pred = read_boxes(path)
+            if len(pred) != len(s):
+                raise DatasetError(f"{path}: {len(pred)} boxes for {len(s)} frames")
+            per_segment.append(ope_scores(pred, s.ground_truth))
+            tpath = result_dir / f"{s.name}_time.txt"
+            if tpath.is_file():
+                t = np.loadtxt(tpath, ndmin=1)
+                frames += len(t) - 1
+                seconds += float(t[1:].sum())
+        per_seq.append(_mean_scores(per_segment))
     scores = dataset_scores(per_seq)
     scores["fps"] = frames / seconds if seconds > 0 else float("nan")
     scores["sequences"] = len(seqs)
+    scores["restarts"] = restarts
     return scores
 
 
 def report(results: str | Path, dataset: str, root: str | Path, sequences: list[str] | None = None,
-           trackers: list[str] | None = None) -> dict[str, dict]:
-    """Scores of every tracker folder under ``<results>/<dataset>/`` (ours and others' raw results)."""
+           trackers: list[str] | None = None, restarts: int = 1) -> dict[str, dict]:
+    """Scores of every tracker folder under ``<results>/<dataset>/`` (ours and others' raw results),
+    or under ``<results>/<dataset>_restarts<K>/``."""
     seqs = load_dataset(dataset, root, sequences)
-    base = Path(results) / dataset
+    base = results_folder(results, dataset, restarts)
     if not base.is_dir():
-        raise DatasetError(f"no results for dataset {dataset!r} under {results} (expected {base})")
+        raise DatasetError(f"no results for dataset {dataset!r} with restarts={restarts} under {results} "
+                           f"(expected {base})")
     names = trackers or sorted(p.name for p in base.iterdir() if p.is_dir())
-    return {name: score_results(base / name, seqs) for name in names}
+    return {name: score_results(base / name, seqs, restarts) for name in names}
 
 
 def format_table(dataset: str, table: dict[str, dict]) -> str:
     """The paper's columns (x100), one row per tracker."""
-    lines = [f"{dataset}", f"{'Tracker':<26}{'P':>7}{'P_norm':>8}{'AUC':>7}{'±SEM':>7}{'FPS':>11}"]
+    restarts = max((s.get("restarts", 1) for s in table.values()), default=1)
+    lines = [f"{dataset}" + (f" ({restarts} restarts per sequence)" if restarts > 1 else ""), f"{'Tracker':<26}{'P':>7}{'P_norm':>8}{'AUC':>7}{'±SEM':>7}{'FPS':>11}"]
     for name, s in sorted(table.items(), key=lambda kv: -kv[1]["auc"]):
         lines.append(f"{name:<26}{100 * s['precision']:>7.1f}{100 * s['norm_precision']:>8.1f}"
                      f"{100 * s['auc']:>7.1f}{100 * s.get('auc_sem', 0.0):>7.1f}{s['fps']:>11.1f}")
