@@ -95,7 +95,9 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str
     return feeds[:frames]
 
 
-def int8_dynamic(model: Path) -> Path:
+def int8_dynamic(model: Path, per_channel: bool = False) -> Path:
+    """MatMul weights to int8 (one scale per tensor, or per output column with ``per_channel``),
+    activations quantized on the fly; convolutions stay fp32."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -103,8 +105,9 @@ def int8_dynamic(model: Path) -> Path:
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model), str(pre))
-        quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8)
-    return _finish(_meta(model), out, _ntc(model), "int8-dynamic")
+        quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
+                         per_channel=per_channel)
+    return _finish(_meta(model), out, _ntc(model), "int8-dynamic-per-channel" if per_channel else "int8-dynamic")
 
 
 def int8_static(model: Path, calib_frames: int, ops: tuple[str, ...] = ("MatMul", "Conv"),
@@ -149,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", type=Path, help="graph 1 (fp32) of an exported pair")
     ap.add_argument("--int8-dynamic", action="store_true")
+    ap.add_argument("--per-channel", action="store_true", help="int8 dynamic: one weight scale per output column")
     ap.add_argument("--int8-static", action="store_true")
     ap.add_argument("--fp16", action="store_true")
     ap.add_argument("--calib-frames", type=int, default=200)
@@ -159,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     todo = [f for f in ("int8_dynamic", "int8_static", "fp16") if getattr(args, f)] or ["int8_dynamic", "int8_static", "fp16"]
     for name in todo:
         out = (int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")), args.calib_dataset,
-                           args.calib_root) if name == "int8_static" else globals()[name](args.model))
+                           args.calib_root) if name == "int8_static"
+               else int8_dynamic(args.model, args.per_channel) if name == "int8_dynamic" else globals()[name](args.model))
         print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0
 

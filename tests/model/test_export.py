@@ -128,3 +128,44 @@ def test_export_cli_update_band(tmp_path, micro_export, band, ok):
     for f in ("matrack_micro.onnx", "matrack_micro.ntc.onnx"):
         props = {p.key: p.value for p in onnx.load(str(tmp_path / "out" / f)).metadata_props}
         assert (props["matrack_rt.update_low"], props["matrack_rt.update_high"]) == ("0.3", "0.8")
+
+
+def _quantize_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "export" / "quantize.py"
+    spec = importlib.util.spec_from_file_location("quantize", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("per_channel, precision", [(False, "int8-dynamic"), (True, "int8-dynamic-per-channel")])
+def test_int8_dynamic_keeps_metadata_and_the_maps(tmp_path, edge_export, per_channel, precision):
+    import shutil
+
+    from matrack_rt.session import OnnxModel, encode_templates
+
+    _, g1 = edge_export
+    src = tmp_path / "edge.onnx"
+    shutil.copyfile(g1, src)
+    shutil.copyfile(g1.with_name("edge.ntc.onnx"), tmp_path / "edge.ntc.onnx")
+    out = _quantize_module().int8_dynamic(src, per_channel)
+    assert out.name == "edge.int8.onnx" and out.with_name("edge.int8.ntc.onnx").is_file()
+    ops = {n.op_type for n in onnx.load(str(out)).graph.node}
+    assert "MatMulInteger" in ops or "DynamicQuantizeMatMul" in ops
+    fp32, int8 = OnnxModel(src), OnnxModel(out)
+    props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert props["matrack_rt.precision"] == precision
+    assert int8.metadata.model_id == fp32.metadata.model_id  # the same weights, another precision
+    rng = np.random.default_rng(7)
+    m = fp32.metadata
+    zs, zd = (rng.integers(0, 256, (1, m.template_size, m.template_size, 3), dtype=np.uint8) for _ in range(2))
+    x = rng.integers(0, 256, (1, m.search_size, m.search_size, 3), dtype=np.uint8)
+    a = fp32.run_graph1(encode_templates(fp32, zs, zd), x)
+    b = int8.run_graph1(encode_templates(int8, zs, zd), x)
+    # quantized, so not exact: the maps stay close (the shipped variants are judged by AUC drift)
+    for k in ("score_map", "size_map", "offset_map"):
+        assert np.abs(a[k] - b[k]).max() < 0.05, k
+        assert not np.array_equal(a[k], b[k])  # it did quantize something
