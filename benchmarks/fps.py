@@ -141,7 +141,7 @@ def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
         # the crop and the decode of this very frame, re-run standalone to time them
         m = backend.metadata
         t = time.perf_counter()
-        crop(f, crop_info(prev, m.search_factor, m.search_size))[None]
+        crop(f, crop_info(prev, m.search_factor, m.search_size, m.search_min_side))[None]
         crops.append(time.perf_counter() - t)
         out = timed.maps[-1]
         t = time.perf_counter()
@@ -280,7 +280,7 @@ def ablations(path: Path, frames, box, threads: int, n: int) -> dict:
     # the session (search crop only; templates could be cached).
     om = OnnxModel(path, providers=["CPUExecutionProvider"], intra_op_threads=threads)
     m = om.metadata
-    x = crop(frames[1], crop_info(np.array(box), m.search_factor, m.search_size))
+    x = crop(frames[1], crop_info(np.array(box), m.search_factor, m.search_size, m.search_min_side))
     mean = np.array([0.485, 0.456, 0.406], np.float32) * 255
     inv = 1.0 / (np.array([0.229, 0.224, 0.225], np.float32) * 255)
     t = time.perf_counter()

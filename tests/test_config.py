@@ -31,6 +31,9 @@ def test_base_group_sizes_match_the_paper():
         ({"search_factor": 0}, "positive"),
         ({"head_channels": (8, 8, 8)}, "4 positive"),
         ({"depth": 0}, "positive int"),
+        ({"search_min_side": -1}, "search_min_side"),
+        ({"search_min_side": 64.5}, "search_min_side"),
+        ({"search_min_side": True}, "search_min_side"),
     ],
 )
 def test_invalid_configs_raise(changes, message):

@@ -14,6 +14,19 @@ def test_crop_region_follows_sample_target():
     assert info.y0 == pytest.approx(40 - side / 2)
 
 
+@pytest.mark.parametrize("box, factor, min_side, side", [
+    ((10, 20, 5, 5), 4.0, 0, 20),       # OSTrack's rule
+    ((10, 20, 5, 5), 4.0, 64, 64),      # a tiny target: the floor wins
+    ((10, 20, 30, 40), 4.0, 64, 139),   # ceil(sqrt(1200) * 4) = 139 > 64: the floor does nothing
+    ((10, 20, 16, 16), 4.0, 64, 64),    # exactly at the floor
+])
+def test_crop_side_has_a_floor_and_stays_centred(box, factor, min_side, side):
+    info = crop_info(box, factor, 128, min_side)
+    assert info.scale == pytest.approx(128 / side)
+    x, y, w, h = box
+    assert (info.x0 + side / 2, info.y0 + side / 2) == pytest.approx((x + w / 2, y + h / 2))
+
+
 @pytest.mark.parametrize("box", [(40.0, 30.0, 20.0, 10.0), (0.5, 0.5, 3.0, 2.0), (85.0, 60.0, 14.0, 19.0)])
 def test_crop_maps_a_bright_square_to_where_to_crop_says(box, rng):
     frame = (rng.random((100, 120, 3)) * 40).astype(np.uint8)

@@ -1,3 +1,4 @@
+import dataclasses
 import threading
 
 import numpy as np
@@ -114,6 +115,21 @@ def test_result_box_follows_the_peak_and_is_float(rng):
     ok, box = t.update(f)
     assert ok is True and box == tuple(round(v) for v in t.last_result.box)
     assert all(type(v) is int for v in box)
+
+
+@pytest.mark.parametrize("min_side, side", [(0, 20.0), (64, 64.0), (10, 20.0)])
+def test_search_region_floor_from_the_metadata_decodes_in_the_wider_region(min_side, side, rng):
+    # a 5 x 5 target: the region is ceil(5 * 4) = 20 px, or the metadata's floor when larger
+    backend = ScriptedBackend([(0.9, (1, 3), (0.25, 0.125), 0.9)])
+    backend.metadata = dataclasses.replace(backend.metadata, search_min_side=min_side)
+    t = Tracker(backend, hanning=False)
+    f = frame(rng)
+    t.init(f, (60, 40, 5, 5))
+    r = t.track(f)
+    cx = 62.5 - side / 2 + (3 + 0.5) / 4 * side
+    cy = 42.5 - side / 2 + (1 + 0.5) / 4 * side
+    w, h = 0.25 * side, 0.125 * side
+    np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
 
 
 def test_lost_target_keeps_the_box_and_recovers(rng):

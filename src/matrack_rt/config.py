@@ -57,6 +57,10 @@ class MATrackConfig:
         template_size: side of the static and dynamic template crops (multiple of 16).
         search_factor: search crop side = sqrt(w*h) * search_factor.
         template_factor: template crop side = sqrt(w*h) * template_factor.
+        search_min_side: least side of the search region in frame pixels (ours; 0 = off, OSTrack's
+            rule alone). A 5 px target gives a 20 px region at factor 4, which a target moving 10 px
+            per frame leaves at once; with a floor the region stays wide and the target is smaller
+            in the crop. The runtime and the training crops apply the same rule (graph metadata).
         embed_dim, depth, num_heads, mlp_ratio: O-ViT width, number of blocks, heads, MLP ratio.
         mhb_heads: heads of the MHB cross-attentions.
         aktg_hidden: hidden width of the AKTG MLPs (they act on one head's C/h channels).
@@ -75,6 +79,7 @@ class MATrackConfig:
     template_size: int = 128
     search_factor: float = 4.0
     template_factor: float = 2.0
+    search_min_side: int = 0
     embed_dim: int = 768
     depth: int = 12
     num_heads: int = 12
@@ -105,6 +110,8 @@ class MATrackConfig:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"{key} must be a positive number, got {v!r}")
+        if not isinstance(self.search_min_side, int) or isinstance(self.search_min_side, bool) or self.search_min_side < 0:
+            raise ConfigError(f"search_min_side must be an int >= 0 (frame pixels; 0 = off), got {self.search_min_side!r}")
         for key in ("embed_dim", "depth", "num_heads", "mhb_heads", "aktg_hidden", "ntc_dim"):
             v = getattr(self, key)
             if not isinstance(v, int) or v < 1:

@@ -35,12 +35,13 @@ class CropInfo:
                          b[2] * self.scale, b[3] * self.scale])
 
 
-def crop_info(box, factor: float, out_size: int) -> CropInfo:
+def crop_info(box, factor: float, out_size: int, min_side: int = 0) -> CropInfo:
     """OSTrack's ``sample_target`` region: a square of side ceil(sqrt(w*h) * factor) centred on the
-    box. Unlike OSTrack the corner is not rounded: warpAffine samples sub-pixel positions for free."""
+    box, at least ``min_side`` px (ours, ``MATrackConfig.search_min_side``; 0 = OSTrack's rule).
+    Unlike OSTrack the corner is not rounded: warpAffine samples sub-pixel positions for free."""
     x, y, w, h = (float(v) for v in box)
     side = math.ceil(math.sqrt(w * h) * factor)
-    side = max(side, 1)
+    side = max(side, min_side, 1)
     return CropInfo(x + 0.5 * w - 0.5 * side, y + 0.5 * h - 0.5 * side, out_size / side, out_size)
 
 

@@ -44,6 +44,7 @@ class ModelMetadata:
     exporter_version: str
     lost_threshold: float | None
     props: dict
+    search_min_side: int = 0  # optional key: files exported before it was added crop without a floor
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str) -> ModelMetadata:
@@ -71,9 +72,12 @@ class ModelMetadata:
                 update_low=float(get("update_low")), update_high=float(get("update_high")),
                 precision=get("precision"), exporter_version=get("exporter_version"),
                 lost_threshold=float(lost) if lost is not None else None, props=dict(props),
+                search_min_side=int(props.get("matrack_rt.search_min_side", "0")),
             )
         except ValueError as exc:
             raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc
+        if meta.search_min_side < 0:
+            raise ModelFileError(f"{source}: search_min_side {meta.search_min_side} < 0 in metadata")
         if meta.feat_size * meta.output_stride != meta.search_size:
             raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
         return meta

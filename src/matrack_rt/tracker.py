@@ -234,7 +234,7 @@ class Tracker:
                 f"{img.shape[1]}x{img.shape[0]}; call init() again for a new resolution"
             )
         m = self._meta
-        info = crop_info(st.box, m.search_factor, m.search_size)
+        info = crop_info(st.box, m.search_factor, m.search_size, m.search_min_side)
         search = crop(img, info)[None]
         out = self.model.run_graph1(st.template_tokens, search)
         box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)

@@ -60,7 +60,8 @@ def test_metadata_and_shared_model_id(edge_export):
     assert p1["matrack_rt.model_id"] == p2["matrack_rt.model_id"]
     assert p1["matrack_rt.role"] == "backbone_head" and p2["matrack_rt.role"] == "ntc"
     for key, value in (("config_name", "edge"), ("search_size", "128"), ("template_size", "64"),
-                       ("output_stride", "16"), ("update_low", "0.5"), ("update_high", "1.0")):
+                       ("output_stride", "16"), ("update_low", "0.5"), ("update_high", "1.0"),
+                       ("search_min_side", "0")):
         assert p1[f"matrack_rt.{key}"] == value
     # the graphs name their stem and its pretrained weights, and their cost
     assert p1["matrack_rt.stem"].startswith("mobilenet_v2: torchvision MobileNetV2, ImageNet-1k")
@@ -169,3 +170,13 @@ def test_int8_dynamic_keeps_metadata_and_the_maps(tmp_path, edge_export, per_cha
     for k in ("score_map", "size_map", "offset_map"):
         assert np.abs(a[k] - b[k]).max() < 0.05, k
         assert not np.array_equal(a[k], b[k])  # it did quantize something
+
+
+@pytest.mark.parametrize("props, expected", [({}, 0), ({"matrack_rt.search_min_side": "64"}, 64)])
+def test_search_min_side_is_read_from_the_metadata_and_absent_means_off(edge_export, props, expected):
+    from matrack_rt.session import ModelMetadata
+
+    _, g1 = edge_export
+    base = {p.key: p.value for p in onnx.load(str(g1), load_external_data=False).metadata_props}
+    base.pop("matrack_rt.search_min_side")  # a file exported before the key existed
+    assert ModelMetadata.from_props({**base, **props}, "test").search_min_side == expected

@@ -204,3 +204,21 @@ def test_compact_of_a_finished_run_resumes_with_more_stage1_steps(tmp_path):
     log = read_log(tmp_path / "b")
     assert [r["step"] for r in log if r["stage"] == 1] == [7, 8, 9]
     assert [r["step"] for r in log if r["stage"] == 2] == [1, 2]
+
+
+@pytest.mark.parametrize("min_side, region", [(0, 20.0), (64, 64.0), (16, 20.0)])
+def test_training_search_crops_use_the_runtime_region_floor(min_side, region):
+    import numpy as np
+
+    from matrack_rt.config import get_config
+    from matrack_rt.train.data import JitterConfig, make_sample
+
+    cfg = get_config("edge").replace(search_min_side=min_side)
+    still = JitterConfig(search_scale=0, search_center=0, flip_probability=0, blur_probability=0, color_jitter=0)
+    frame = np.zeros((200, 200, 3), np.uint8)
+    box = np.array([100.0, 60.0, 5.0, 5.0])
+    view = (frame, box, True)
+    s = make_sample([view, view, view], cfg, still, np.random.default_rng(0))
+    # a 5 px target in a `region` px region: 5 / region of the crop, centred; the templates keep their rule
+    np.testing.assert_allclose(s["box"].numpy(), [0.5, 0.5, 5 / region, 5 / region], atol=1e-6)
+    assert s["template_static"].shape == (cfg.template_size, cfg.template_size, 3)
