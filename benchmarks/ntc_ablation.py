@@ -4,10 +4,11 @@ and with the paper's literal band (0.3, 0.8), on the same frames; report AUC, ho
 ran and how often it replaced the template. Optionally sweep the lost-target threshold first.
 
     python benchmarks/ntc_ablation.py MODEL.onnx --dataset otb --root ../shared/data/real/dev \
-        [--lost-thresholds 0,0.1,0.2] [--json out.json]
+        [--lost-thresholds 0,0.1,0.2] [--restarts K] [--json out.json]
 
 The NTC graph runs every ``min_update_interval`` frames while the target is not lost; the update
-rate is updates / NTC runs.
+rate is updates / NTC runs. ``--restarts K`` runs every arm K times per sequence from later start
+frames (``matrack-rt eval --restarts``): a steadier comparison of the arms on the same frames.
 """
 
 from __future__ import annotations
@@ -22,30 +23,33 @@ import numpy as np
 
 from matrack_rt import OnnxModel, Tracker
 from matrack_rt.eval import dataset_scores, ope_scores
-from matrack_rt.eval.datasets import load_dataset
+from matrack_rt.eval.datasets import load_dataset, restart_segments
+from matrack_rt.eval.metrics import mean_of_runs
 
 
-def run_arm(model, seqs, frames, **options) -> dict:
+def run_arm(model, seqs, frames, restarts: int = 1, **options) -> dict:
     per, updates, ntc_runs, confidences, n_frames = [], 0, 0, [], 0
     per_seq = {}
-    for s in seqs:
-        t = Tracker(model, **options)
-        fr = frames[s.name]
-        t.init(fr[0], s.ground_truth[0])
-        boxes = [s.ground_truth[0]]
-        seq_updates = 0
-        for f in fr[1:]:
-            r = t.track(f)
-            boxes.append(r.box)
-            if not np.isnan(r.confidence):
-                ntc_runs += 1
-                confidences.append(r.confidence)
-            seq_updates += r.template_updated
-        scores = ope_scores(np.array(boxes), s.ground_truth)
+    for seq in seqs:
+        runs, seq_updates = [], 0
+        for s in restart_segments(seq, restarts):
+            t = Tracker(model, **options)
+            fr = frames[seq.name][len(seq) - len(s):]
+            t.init(fr[0], s.ground_truth[0])
+            boxes = [s.ground_truth[0]]
+            for f in fr[1:]:
+                r = t.track(f)
+                boxes.append(r.box)
+                if not np.isnan(r.confidence):
+                    ntc_runs += 1
+                    confidences.append(r.confidence)
+                seq_updates += r.template_updated
+            runs.append(ope_scores(np.array(boxes), s.ground_truth))
+            n_frames += len(fr) - 1
+        scores = mean_of_runs(runs)
         per.append(scores)
         updates += seq_updates
-        n_frames += len(fr) - 1
-        per_seq[s.name] = {"auc": round(100 * scores["auc"], 2), "updates": seq_updates}
+        per_seq[seq.name] = {"auc": round(100 * scores["auc"], 2), "updates": seq_updates}
     ds = dataset_scores(per)
     return {
         "auc": round(100 * ds["auc"], 2), "precision": round(100 * ds["precision"], 2),
@@ -64,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", required=True)
     ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on)")
     ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
+    ap.add_argument("--restarts", type=int, default=1, help="runs per sequence from later starts (1 = one pass)")
     ap.add_argument("--json", help="write the result here too")
     args = ap.parse_args(argv)
     bands = []
@@ -75,15 +80,17 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= low < high <= 1:
             ap.error(f"--bands: {item!r} needs 0 <= low < high <= 1")
         bands.append((low, high))
+    if args.restarts < 1:
+        ap.error(f"--restarts must be >= 1, got {args.restarts}")
 
     seqs = load_dataset(args.dataset, args.root)
     frames = {s.name: [cv2.imread(f) for f in s.frames] for s in seqs}
     model = OnnxModel(args.model, providers=["CPUExecutionProvider"], intra_op_threads=1)
     res: dict = {"model": Path(args.model).name, "dataset": args.dataset, "root": args.root,
-                 "sequences": len(seqs)}
-    options: dict = {}
+                 "sequences": len(seqs), "restarts": args.restarts}
+    options: dict = {"restarts": args.restarts}
     if args.lost_thresholds:
-        sweep = {thr: run_arm(model, seqs, frames, lost_threshold=thr)["auc"]
+        sweep = {thr: run_arm(model, seqs, frames, args.restarts, lost_threshold=thr)["auc"]
                  for thr in (float(v) for v in args.lost_thresholds.split(","))}
         res["lost_threshold_sweep"] = {str(k): v for k, v in sweep.items()}
         options["lost_threshold"] = max(sweep, key=lambda k: (sweep[k], -k))

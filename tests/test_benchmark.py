@@ -67,6 +67,27 @@ def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_pat
     assert rep["updates_on"]["ntc_runs"] > 0 and set(rep["lost_threshold_sweep"]) == {"0.0", "0.2"}
 
 
+def test_ntc_ablation_restarts_run_every_segment(micro_export, tmp_path):
+    from matrack_rt.eval.datasets import load_dataset, restart_segments
+    from matrack_rt.synth import SceneConfig, write_dataset
+
+    _, g1 = micro_export
+    root = tmp_path / "synth"
+    write_dataset(root, 2, 12, 1_000_310, SceneConfig(width=160, height=120, backgrounds="procedural"))
+    out = tmp_path / "ntc.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ntc_ablation.py"), str(g1), "--dataset",
+                        "synthetic", "--root", str(root), "--restarts", "3", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    segments = [seg for s in load_dataset("synthetic", root) for seg in restart_segments(s, 3)]
+    assert len(segments) > 2  # more runs than sequences
+    assert rep["restarts"] == 3
+    for arm in ("updates_on", "updates_off"):
+        assert rep[arm]["frames"] == sum(len(seg) - 1 for seg in segments)
+        assert len(rep[arm]["per_sequence"]) == 2  # still one entry per sequence
+
+
 def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path):
     """The GPU script's logic, on the CPU (eager only: compiling takes minutes here)."""
     import pytest

@@ -95,6 +95,15 @@ def ope_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
     }
 
 
+def mean_of_runs(runs: list[dict]) -> dict:
+    """One sequence's numbers from several runs over it (``--restarts``): the mean of each value and
+    curve, so the sequence still counts once in :func:`dataset_scores`."""
+    if not runs:
+        raise InvalidBoxError("no runs to average")
+    return {k: (np.mean([r[k] for r in runs], axis=0) if isinstance(runs[0][k], np.ndarray)
+                else float(np.mean([r[k] for r in runs]))) for k in runs[0]}
+
+
 def dataset_scores(per_sequence: list[dict]) -> dict:
     """Dataset numbers = mean over sequences of the per-sequence values (pysot), and ``auc_sem``, the
     standard error of that mean AUC over sequences (0 for one sequence): on a handful of sequences one

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from .datasets import Sequence, load_dataset, read_boxes, restart_segments
-from .metrics import dataset_scores, ope_scores
+from .metrics import dataset_scores, mean_of_runs, ope_scores
 from .trackers import TrackerSpec
 
 
@@ -102,11 +102,6 @@ def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str 
     return out
 
 
-def _mean_scores(scores: list[dict]) -> dict:
-    return {k: (np.mean([s[k] for s in scores], axis=0) if isinstance(scores[0][k], np.ndarray)
-                else float(np.mean([s[k] for s in scores]))) for k in scores[0]}
-
-
 def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 1) -> dict:
     """Dataset scores of one tracker's result folder (missing sequences are an error), with FPS
     from the time files when present (frames / total seconds, init frame excluded). With restarts,
@@ -129,7 +124,7 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
                 t = np.loadtxt(tpath, ndmin=1)
                 frames += len(t) - 1
                 seconds += float(t[1:].sum())
-        per_seq.append(_mean_scores(per_segment))
+        per_seq.append(mean_of_runs(per_segment))
     scores = dataset_scores(per_seq)
     scores["fps"] = frames / seconds if seconds > 0 else float("nan")
     scores["sequences"] = len(seqs)
