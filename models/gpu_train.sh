@@ -13,10 +13,13 @@ minutes="${MINUTES:-8}"
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 python -c "import torch, cv2; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.__version__, torch.cuda.get_device_name())"
 step=$(python -c "import torch; print(torch.load('checkpoints/edge_real.pt', map_location='cpu', weights_only=True)['step'])")
+# the checkpoint's crop rule goes on (search-region floor: a model property, configs/edge_real.toml)
+floor=$(python -c "import torch; print(torch.load('checkpoints/edge_real.pt', map_location='cpu', weights_only=True)['config'].get('search_min_side', 0))")
 mkdir -p "$out"
 cat > "$out/gpu.toml" <<TOML
 name = "edge_real_gpu"
 model = "edge"
+model_overrides = { search_min_side = $floor }
 out_dir = "$out/edge_real_gpu"
 resume_from = "checkpoints/edge_real.pt"
 steps = $((step + 3000))
