@@ -22,7 +22,8 @@ python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out runs/edg
 thr=$(python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --dataset otb --root "$dev" \
       --lost-thresholds 0,0.1,0.2,0.3 --json results/ntc_sweep_dev.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
-# the NTC band: the paper's (0.3, 0.8); [0.5, 1] replaced the template on nearly every check (step 4)
+# the NTC band: the paper's (0.3, 0.8); [0.5, 1] replaced the template on nearly every check (step 4);
+# the search-region floor (48 px) comes with the checkpoint's configuration
 python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr" \
   --update-band 0.3,0.8
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
@@ -43,6 +44,7 @@ for spec in "matrack models/matrack_edge.onnx MATrack-edge" "matrack models/matr
   set -- $spec
   model=(); [ "$2" != "-" ] && model=(--model "$2")
   matrack-rt eval --dataset otb --root "$dev" --tracker "$1" "${model[@]}" --name "$3" --results results/dev --quiet
+  matrack-rt eval --dataset otb --root "$dev" --tracker "$1" "${model[@]}" --name "$3" --results results/dev --restarts 5 --quiet
   matrack-rt eval --dataset synthetic --root data/synth_night_eval --tracker "$1" "${model[@]}" --name "$3" --results results/synth --quiet
   for sd in 0 1 2; do
     root=data/dev_night; [ $sd != 0 ] && root=data/dev_night_s$sd
@@ -50,6 +52,7 @@ for spec in "matrack models/matrack_edge.onnx MATrack-edge" "matrack models/matr
   done
 done
 matrack-rt report results/dev --dataset otb --root "$dev" --json benchmarks/results/eval/dev.json
+matrack-rt report results/dev --dataset otb --root "$dev" --restarts 5 --json benchmarks/results/eval/dev_restarts5.json
 matrack-rt report results/synth --dataset synthetic --root data/synth_night_eval --json benchmarks/results/eval/synth.json
 matrack-rt report results/dev_night_s0 --dataset uavdark135 --root data/dev_night --json benchmarks/results/eval/dev_night.json
 for sd in 1 2; do
