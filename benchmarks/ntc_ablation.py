@@ -88,20 +88,20 @@ def main(argv: list[str] | None = None) -> int:
     model = OnnxModel(args.model, providers=["CPUExecutionProvider"], intra_op_threads=1)
     res: dict = {"model": Path(args.model).name, "dataset": args.dataset, "root": args.root,
                  "sequences": len(seqs), "restarts": args.restarts}
-    options: dict = {"restarts": args.restarts}
+    options: dict = {}  # Tracker options shared by every arm
     if args.lost_thresholds:
         sweep = {thr: run_arm(model, seqs, frames, args.restarts, lost_threshold=thr)["auc"]
                  for thr in (float(v) for v in args.lost_thresholds.split(","))}
         res["lost_threshold_sweep"] = {str(k): v for k, v in sweep.items()}
         options["lost_threshold"] = max(sweep, key=lambda k: (sweep[k], -k))
         res["lost_threshold"] = options["lost_threshold"]
-    res["updates_on"] = run_arm(model, seqs, frames, **options)
-    res["updates_off"] = run_arm(model, seqs, frames, template_updates=False, **options)
-    res["paper_band"] = run_arm(model, seqs, frames, update_band=(0.3, 0.8), **options)
+    res["updates_on"] = run_arm(model, seqs, frames, args.restarts, **options)
+    res["updates_off"] = run_arm(model, seqs, frames, args.restarts, template_updates=False, **options)
+    res["paper_band"] = run_arm(model, seqs, frames, args.restarts, update_band=(0.3, 0.8), **options)
     arms = ["updates_on", "updates_off", "paper_band"]
     for low, high in bands:
         arms.append(f"band_{low:g}_{high:g}")
-        res[arms[-1]] = run_arm(model, seqs, frames, update_band=(low, high), **options)
+        res[arms[-1]] = run_arm(model, seqs, frames, args.restarts, update_band=(low, high), **options)
     for arm in arms:
         r = res[arm]
         print(f"{arm:12s} AUC {r['auc']:5.1f}  updates {r['updates']:4d} / {r['ntc_runs']:4d} NTC runs "

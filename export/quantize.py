@@ -160,11 +160,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calib-root", help="root of --calib-dataset (e.g. ../shared/data/real/train)")
     ap.add_argument("--static-ops", default="MatMul,Conv", help="op types static int8 quantizes")
     args = ap.parse_args(argv)
-    todo = [f for f in ("int8_dynamic", "int8_static", "fp16") if getattr(args, f)] or ["int8_dynamic", "int8_static", "fp16"]
-    for name in todo:
-        out = (int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")), args.calib_dataset,
-                           args.calib_root) if name == "int8_static"
-               else int8_dynamic(args.model, args.per_channel) if name == "int8_dynamic" else globals()[name](args.model))
+    variants = {
+        "int8_dynamic": lambda: int8_dynamic(args.model, args.per_channel),
+        "int8_static": lambda: int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")),
+                                           args.calib_dataset, args.calib_root),
+        "fp16": lambda: fp16(args.model),
+    }
+    for name in [v for v in variants if getattr(args, v)] or list(variants):
+        out = variants[name]()
         print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0
 

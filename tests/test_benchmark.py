@@ -50,18 +50,23 @@ def test_soak_benchmark_writes_windows_and_thread_check(micro_export, tmp_path):
     assert rep["shared_model_threads"]["frames"] == 2 * 7
 
 
-def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_path):
+def _ntc_ablation(micro_export, tmp_path, frames, first_seed, *options):
+    """ntc_ablation.py on two fresh synthetic sequences: (its JSON report, the dataset root)."""
     from matrack_rt.synth import SceneConfig, write_dataset
 
     _, g1 = micro_export
     root = tmp_path / "synth"
-    write_dataset(root, 2, 15, 1_000_300, SceneConfig(width=160, height=120, backgrounds="procedural"))
+    write_dataset(root, 2, frames, first_seed, SceneConfig(width=160, height=120, backgrounds="procedural"))
     out = tmp_path / "ntc.json"
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ntc_ablation.py"), str(g1), "--dataset",
-                        "synthetic", "--root", str(root), "--lost-thresholds", "0,0.2", "--json", str(out)],
+                        "synthetic", "--root", str(root), *options, "--json", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    rep = json.loads(out.read_text())
+    return json.loads(out.read_text()), root
+
+
+def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_path):
+    rep, _ = _ntc_ablation(micro_export, tmp_path, 15, 1_000_300, "--lost-thresholds", "0,0.2")
     assert rep["updates_off"]["updates"] == 0 and rep["updates_off"]["ntc_runs"] == 0
     assert rep["updates_on"]["frames"] == rep["updates_off"]["frames"] == 2 * 14
     assert rep["updates_on"]["ntc_runs"] > 0 and set(rep["lost_threshold_sweep"]) == {"0.0", "0.2"}
@@ -69,17 +74,8 @@ def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_pat
 
 def test_ntc_ablation_restarts_run_every_segment(micro_export, tmp_path):
     from matrack_rt.eval.datasets import load_dataset, restart_segments
-    from matrack_rt.synth import SceneConfig, write_dataset
 
-    _, g1 = micro_export
-    root = tmp_path / "synth"
-    write_dataset(root, 2, 12, 1_000_310, SceneConfig(width=160, height=120, backgrounds="procedural"))
-    out = tmp_path / "ntc.json"
-    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ntc_ablation.py"), str(g1), "--dataset",
-                        "synthetic", "--root", str(root), "--restarts", "3", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    rep = json.loads(out.read_text())
+    rep, root = _ntc_ablation(micro_export, tmp_path, 12, 1_000_310, "--restarts", "3")
     segments = [seg for s in load_dataset("synthetic", root) for seg in restart_segments(s, 3)]
     assert len(segments) > 2  # more runs than sequences
     assert rep["restarts"] == 3

@@ -29,9 +29,9 @@ from .errors import (
 from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, rect_from_box
 from .session import ModelMetadata, OnnxModel, encode_templates
 
-# The int8 variant (dynamic int8 MatMuls): on dev/ its AUC is within the measurement's noise of the
-# fp32 graph (52.8 vs 50.2 as-is, 45.1 vs 43.8 darkened, three seeds) and it is the fastest variant
-# (models/MODEL_CARD.md).
+# The int8 variant (dynamic int8 MatMuls): on dev/ its AUC is within a point of the fp32 graph
+# (58.4 vs 58.1 one pass, 50.1 vs 49.8 with 5 restarts, 47.3 vs 47.1 synthetic) and it is the
+# fastest variant (models/MODEL_CARD.md).
 DEFAULT_MODEL_FILE = "matrack_edge.int8.onnx"
 DEFAULT_LOST_THRESHOLD = 0.2
 
