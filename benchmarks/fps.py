@@ -2,7 +2,7 @@
 """End-to-end FPS of the runtime, with the time broken down, and side-by-side references.
 
     python benchmarks/fps.py [--model M.onnx] [--video V --box x,y,w,h] [--frames 300]
-                             [--threads default,1,2] [--spin on,off] [--variants fp32,int8,int8s,fp16]
+                             [--threads default,1,2] [--spin on,off] [--variants fp32,int8,int8h,int8s,fp16] [--rounds 5]
                              [--providers CPUExecutionProvider] [--backends openvino,openvino-bf16,opencv]
                              [--baseline-model PREV.onnx] [--no-torch] [--peer-nanotrack DIR]
                              [--configs base,small,tiny,edge] [--drift-sequences K] [--json out.json]
@@ -10,7 +10,9 @@
 Per model variant x execution provider x thread count: warm-up, then N tracked frames (real decoded
 frames: the synthetic night clip, or your video), p50/p90/p99 latency and FPS end to end, split into
 crop/preprocess, graph 1, NTC graph, decode/postprocess and the rest of the Python around the
-sessions. In the same run: the torch reference model (eager, same frames, same tracker logic) and,
+sessions. Rows take turns: every row tracks a share of its frames in each of ``--rounds`` rounds, so a
+host that slows down mid-run slows every row alike, and ``*_by_round`` ratios compare frames timed
+close together. In the same run: the torch reference model (eager, same frames, same tracker logic) and,
 optionally, OpenCV's TrackerNano with the NanoTrack v2 files, so every ratio comes from one run.
 ``--configs`` adds a table of the named configurations (random weights: speed does not depend on
 them) with GFLOPs and the fraction of this machine's measured fp32 MatMul peak each reaches.
@@ -40,7 +42,7 @@ from matrack_rt import ModelFileError, OnnxModel, Tracker, default_model_path
 from matrack_rt.geometry import crop, crop_info, decode_peak
 from matrack_rt.graph_io import ntc_path_for
 
-VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8s": ".int8s", "fp16": ".fp16"}
+VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8h": ".int8h", "int8s": ".int8s", "fp16": ".fp16"}
 
 
 def machine() -> dict:
@@ -117,63 +119,157 @@ def percentiles(xs: list[float]) -> dict:
             "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean())}
 
 
-def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
-    """Track ``warmup + n`` frames (cycling the clip), timing each ``track`` call and its parts."""
-    timed = TimedBackend(backend)
-    tracker = Tracker(timed, **options)
-    tracker.init(frames[0], box)
-    seq = frames[1:]
-    total, g1, ntc, crops, decodes = [], [], [], [], []
-    for i in range(warmup + n):
-        if i and i % len(seq) == 0:
-            tracker.init(frames[0], box)
-        f = seq[i % len(seq)]
-        prev = np.array(tracker.last_result.box)
+class ClipRow:
+    """One timed row: a tracker on the clip (cycled, re-initialised at its end), tracked in chunks so
+    that rows can take turns (``--rounds``). Rows measured one after another on a shared host read its
+    drift as differences between rows; taking turns spreads every row over the whole run, and the
+    per-round figures give each ratio from frames timed minutes, not tens of minutes, apart."""
+
+    def __init__(self, frames, box, warmup: int) -> None:
+        self.frames, self.box, self.seq, self.i = frames, box, frames[1:], 0
+        self.times: list[float] = []
+        self.round_fps: list[float] = []
+        self.init()
+        self._advance(warmup, record=False)
+
+    def init(self) -> None:
+        raise NotImplementedError
+
+    def track_one(self, frame, record: bool) -> float:
+        raise NotImplementedError
+
+    def _advance(self, n: int, record: bool) -> list[float]:
+        out = []
+        for _ in range(n):
+            if self.i and self.i % len(self.seq) == 0:
+                self.init()
+            out.append(self.track_one(self.seq[self.i % len(self.seq)], record))
+            self.i += 1
+        return out
+
+    def run(self, n: int) -> None:
+        ts = self._advance(n, record=True)
+        self.times += ts
+        if ts:
+            self.round_fps.append(len(ts) / sum(ts))
+
+    def result(self) -> dict:
+        return {"frames": len(self.times), **percentiles(self.times), "fps": 1.0 / statistics.fmean(self.times),
+                "round_fps": self.round_fps}
+
+
+class TrackerRow(ClipRow):
+    """matrack-rt's ``Tracker`` on a backend, each ``track`` call timed with its parts."""
+
+    def __init__(self, backend, frames, box, warmup: int, **options) -> None:
+        self.backend, self.timed = backend, TimedBackend(backend)
+        self.tracker = Tracker(self.timed, **options)
+        self.g1: list[float] = []
+        self.ntc: list[float] = []
+        self.crops: list[float] = []
+        self.decodes: list[float] = []
+        super().__init__(frames, box, warmup)
+
+    def init(self) -> None:
+        self.tracker.init(self.frames[0], self.box)
+
+    def track_one(self, f, record: bool) -> float:
+        timed = self.timed
+        prev = np.array(self.tracker.last_result.box)
         n_g1, n_ntc = len(timed.g1), len(timed.ntc)
         t = time.perf_counter()
-        tracker.track(f)
+        self.tracker.track(f)
         dt = time.perf_counter() - t
-        if i < warmup:
-            continue
-        total.append(dt)
-        g1.append(timed.g1[-1] if len(timed.g1) > n_g1 else 0.0)
-        ntc.append(timed.ntc[-1] if len(timed.ntc) > n_ntc else 0.0)
+        if not record:
+            return dt
+        self.g1.append(timed.g1[-1] if len(timed.g1) > n_g1 else 0.0)
+        self.ntc.append(timed.ntc[-1] if len(timed.ntc) > n_ntc else 0.0)
         # the crop and the decode of this very frame, re-run standalone to time them
-        m = backend.metadata
+        m = self.backend.metadata
         t = time.perf_counter()
         crop(f, crop_info(prev, m.search_factor, m.search_size, m.search_min_side))[None]
-        crops.append(time.perf_counter() - t)
+        self.crops.append(time.perf_counter() - t)
         out = timed.maps[-1]
         t = time.perf_counter()
-        decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], tracker.window)
-        decodes.append(time.perf_counter() - t)
-    mean = statistics.fmean
-    tot = mean(total)
-    res = {
-        "frames": n, **percentiles(total), "fps": 1.0 / tot, "fps_p50": 1000.0 / percentiles(total)["p50_ms"],
-        "graph1_ms": 1000 * mean(g1), "ntc_ms": 1000 * mean(ntc), "ntc_runs": int(sum(1 for x in ntc if x > 0)),
-        "crop_ms": 1000 * mean(crops), "decode_ms": 1000 * mean(decodes),
-    }
-    res["outside_sessions_ms"] = 1000 * tot - res["graph1_ms"] - res["ntc_ms"]
-    res["python_other_ms"] = res["outside_sessions_ms"] - res["crop_ms"] - res["decode_ms"]
-    res["outside_sessions_fraction"] = res["outside_sessions_ms"] / (1000 * tot)
-    return res
+        decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.tracker.window)
+        self.decodes.append(time.perf_counter() - t)
+        del timed.maps[:-1]  # only the latest maps are read
+        return dt
+
+    def result(self) -> dict:
+        mean = statistics.fmean
+        tot = mean(self.times)
+        res = {**super().result(), "fps_p50": 1000.0 / percentiles(self.times)["p50_ms"],
+               "graph1_ms": 1000 * mean(self.g1), "ntc_ms": 1000 * mean(self.ntc),
+               "ntc_runs": int(sum(1 for x in self.ntc if x > 0)),
+               "crop_ms": 1000 * mean(self.crops), "decode_ms": 1000 * mean(self.decodes)}
+        res["outside_sessions_ms"] = 1000 * tot - res["graph1_ms"] - res["ntc_ms"]
+        res["python_other_ms"] = res["outside_sessions_ms"] - res["crop_ms"] - res["decode_ms"]
+        res["outside_sessions_fraction"] = res["outside_sessions_ms"] / (1000 * tot)
+        return res
 
 
-def bench_nanotrack(folder: str, frames, box, n: int, warmup: int) -> dict:
-    from matrack_rt.eval.trackers import TrackerSpec
+class NanoTrackRow(ClipRow):
+    """OpenCV's TrackerNano with the NanoTrack v2 files, on the same frames."""
 
-    t = TrackerSpec("nano", folder).build()
-    t.init(frames[0], box)
-    seq, times = frames[1:], []
-    for i in range(warmup + n):
-        if i and i % len(seq) == 0:
-            t.init(frames[0], box)
-        s = time.perf_counter()
-        t.track(seq[i % len(seq)])
-        if i >= warmup:
-            times.append(time.perf_counter() - s)
-    return {"frames": n, **percentiles(times), "fps": 1.0 / statistics.fmean(times)}
+    def __init__(self, folder: str, frames, box, warmup: int) -> None:
+        from matrack_rt.eval.trackers import TrackerSpec
+
+        self.tracker = TrackerSpec("nano", folder).build()
+        super().__init__(frames, box, warmup)
+
+    def init(self) -> None:
+        self.tracker.init(self.frames[0], self.box)
+
+    def track_one(self, f, record: bool) -> float:
+        t = time.perf_counter()
+        self.tracker.track(f)
+        return time.perf_counter() - t
+
+
+class TorchRow(TrackerRow):
+    """The torch reference model behind the same tracker logic, at its own thread count (a process-wide
+    torch setting, so set before each turn)."""
+
+    def __init__(self, threads: int, backend, frames, box, warmup: int) -> None:
+        import torch
+
+        self.threads, self._torch = threads, torch
+        torch.set_num_threads(threads)
+        super().__init__(backend, frames, box, warmup)
+
+    def run(self, n: int) -> None:
+        self._torch.set_num_threads(self.threads)
+        super().run(n)
+
+
+def chunks(n: int, rounds: int) -> list[int]:
+    """``n`` frames split into ``rounds`` near-equal chunks (the first ones one frame longer)."""
+    return [n // rounds + (1 if r < n % rounds else 0) for r in range(rounds)]
+
+
+def run_rounds(rows: list[tuple[ClipRow, int]], rounds: int, log=print) -> None:
+    """Each (row, frames) tracks its frames in ``rounds`` turns; the order rotates every round so that
+    no row always follows the same neighbour (whose idle threads may still spin)."""
+    plan = [chunks(n, rounds) for _, n in rows]
+    for r in range(rounds):
+        for k in range(len(rows)):
+            j = (k + r) % len(rows)
+            rows[j][0].run(plan[j][r])
+        log(f"  round {r + 1}/{rounds} done", flush=True)
+
+
+def round_ratio(a: dict, b: dict) -> dict:
+    """Ratio of two rows' FPS round by round (frames timed close together): median, min and max."""
+    rs = [x / y for x, y in zip(a["round_fps"], b["round_fps"])]
+    return {"median": float(np.median(rs)), "min": min(rs), "max": max(rs), "rounds": len(rs)} if rs else {}
+
+
+def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
+    """Track ``warmup + n`` frames in one go (a single row, no turns)."""
+    row = TrackerRow(backend, frames, box, warmup, **options)
+    row.run(n)
+    return row.result()
 
 
 def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 20) -> float:
@@ -204,7 +300,9 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
     from matrack_rt.model.matrack import count_graph_flops
     from matrack_rt.model.export import export_graphs
 
-    peak = matmul_peak_gflops(threads)
+    # The peak is measured before and after every configuration: on a shared host it drifts, and a
+    # fraction computed from one early reading would say more about the host than about the graph.
+    peaks = [matmul_peak_gflops(threads)]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
@@ -232,10 +330,12 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
                     model.predict_tokens(**tin)
                 torch_s = (time.perf_counter() - t) / max(3, n // 4)
             gflops = flops / 1e9
+            peaks.append(matmul_peak_gflops(threads))
+            peak = float(np.mean(peaks[-2:]))  # the readings just before and just after this row
             rows.append({"config": name, "params_m": count_parameters(model) / 1e6, "gflops": gflops,
                          "tokens": model.config.layout.total, "ort_fps": 1 / ort_s, "torch_fps": 1 / torch_s,
                          "ort_fraction_of_peak": gflops / ort_s / peak, "matmul_peak_gflops": peak,
-                         "threads": threads})
+                         "matmul_peak_readings": peaks[-2:], "threads": threads})
             print(f"  {name:<6} {rows[-1]['params_m']:6.1f}M {gflops:7.2f} GFLOPs  ort {1 / ort_s:7.1f} FPS "
                   f"({100 * rows[-1]['ort_fraction_of_peak']:.0f}% of {peak:.0f} GFLOP/s)  torch {1 / torch_s:6.1f} FPS",
                   flush=True)
@@ -363,13 +463,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--box", help="x,y,w,h of the target in the video's first frame")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--warmup", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rows take turns in this many rounds, so host drift affects every row alike (1: one row after another)")
     ap.add_argument("--threads", default="default,1,2",
                     help="comma-separated graph-1 intra-op thread counts; 'default' = what Tracker() picks")
     ap.add_argument("--spin", default="on", help="comma-separated: on, off (intra-op threads spinning while idle)")
     ap.add_argument("--backends", default="", help="also run graph 1 + NTC on these engines: openvino, openvino-bf16, opencv")
     ap.add_argument("--baseline-model", type=Path, help="also run this model's variants in the same run (e.g. the previous shipped model)")
     ap.add_argument("--providers", help="comma-separated providers (default: every available one)")
-    ap.add_argument("--variants", default="fp32,int8,int8s,fp16", help="precision variants to run when their files exist")
+    ap.add_argument("--variants", default="fp32,int8,int8h,int8s,fp16", help="precision variants to run when their files exist")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch reference")
     ap.add_argument("--peer-nanotrack", help="folder with NanoTrack v2's backbone/head ONNX for cv2.TrackerNano")
     ap.add_argument("--configs", help="also benchmark these named configurations (random weights)")
@@ -417,7 +519,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | onnxruntime {ort.__version__}")
     print(f"model {model} | {source} | {args.frames} frames after {args.warmup} warm-up")
     hdr = f"{'variant':<10}{'provider':<21}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
-    print(hdr)
+    # Build every row first (sessions stay open), then time them taking turns: see ClipRow.
+    rows: list[tuple[dict, ClipRow, int]] = []  # (the row's JSON fields, the row, frames to time)
     for v, path in runs.items():
         for prov in providers:
             for th, spin in ((t, sp) for t in threads for sp in spins):
@@ -428,15 +531,9 @@ def main(argv: list[str] | None = None) -> int:
                     report["results"].append({"variant": v, "provider": prov, "threads": th, "error": str(exc)})
                     continue
                 label = "default" if th is None else th
-                r = {"variant": v, "model": path.name, "provider": prov, "threads": label,
-                     "resolved_threads": om.intra_op_threads, "spin": spin, "precision": om.metadata.precision,
-                     **bench_tracker(om, frames, box, args.frames, args.warmup)}
-                report["results"].append(r)
-                thr = f"{label if th is not None else 'd' + str(om.intra_op_threads)}{'' if spin else 's'}"
-                print(f"{v:<10}{prov:<21}{thr:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}"
-                      f"{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}{r['crop_ms']:>6.2f}{r['decode_ms']:>7.3f}"
-                      f"{r['python_other_ms']:>6.2f}{100 * r['outside_sessions_fraction']:>7.1f}%", flush=True)
-                del om
+                rows.append(({"variant": v, "model": path.name, "provider": prov, "threads": label,
+                              "resolved_threads": om.intra_op_threads, "spin": spin, "precision": om.metadata.precision},
+                             TrackerRow(om, frames, box, args.warmup), args.frames))
     for kind in [b for b in args.backends.split(",") if b]:
         from matrack_rt.backends import make_backend
 
@@ -447,28 +544,42 @@ def main(argv: list[str] | None = None) -> int:
             report["results"].append({"variant": "fp32", "provider": kind, "threads": 1, "error": str(exc)})
             print(f"{kind}: {exc}")
             continue
-        r = {"variant": "bf16" if kind == "openvino-bf16" else "fp32", "model": model.name, "provider": kind, "threads": 1, "resolved_threads": 1,
-             "spin": True, "precision": getattr(be, "precision", "f32"), **bench_tracker(be, frames, box, args.frames, args.warmup)}
-        report["results"].append(r)
-        print(f"{r['variant']:<10}{kind:<21}{1:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}"
-              f"{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)
+        rows.append(({"variant": "bf16" if kind == "openvino-bf16" else "fp32", "model": model.name, "provider": kind,
+                      "threads": 1, "resolved_threads": 1, "spin": True, "precision": getattr(be, "precision", "f32")},
+                     TrackerRow(be, frames, box, args.warmup), args.frames))
     if not args.no_torch:
         try:
-            import torch
-
             backend = torch_backend_for(OnnxModel(model, providers=["CPUExecutionProvider"]).metadata)
             for th in sorted({t for t in threads if t}):
-                torch.set_num_threads(th)
-                r = {"variant": "torch-eager", "threads": th, **bench_tracker(backend, frames, box, max(10, args.frames // 3), min(10, args.warmup))}
-                report["torch"].append(r)
-                print(f"{'torch':<7}{'eager (reference)':<24}{th:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}"
-                      f"{r['p99_ms']:>7.2f}{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)
+                rows.append(({"variant": "torch-eager", "threads": th}, TorchRow(th, backend, frames, box, min(10, args.warmup)),
+                             max(10, args.frames // 3)))
         except ImportError:
             print("torch not installed: no torch reference row")
     if args.peer_nanotrack:
-        r = bench_nanotrack(args.peer_nanotrack, frames, box, args.frames, args.warmup)
-        report["peer"] = {"name": "cv2.TrackerNano (NanoTrack v2)", **r}
-        print(f"{'peer':<7}{'cv2.TrackerNano':<24}{'':>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}")
+        rows.append(({"name": "cv2.TrackerNano (NanoTrack v2)", "variant": "peer"},
+                     NanoTrackRow(args.peer_nanotrack, frames, box, args.warmup), args.frames))
+    rounds = max(1, min(args.rounds, min((n for _, _, n in rows), default=1)))
+    report["rounds"] = rounds
+    print(f"{len(rows)} rows, {rounds} rounds of turns")
+    run_rounds([(row, n) for _, row, n in rows], rounds)
+    print(hdr)
+    for fields, row, _ in rows:
+        r = {**fields, **row.result()}
+        if fields["variant"] == "peer":
+            del r["variant"]
+            report["peer"] = r
+            print(f"{'peer':<7}{'cv2.TrackerNano':<24}{'':>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}")
+        elif fields["variant"] == "torch-eager":
+            report["torch"].append(r)
+            print(f"{'torch':<7}{'eager (reference)':<24}{r['threads']:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}"
+                  f"{r['p99_ms']:>7.2f}{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)
+        else:
+            report["results"].append(r)
+            th = r["threads"]
+            thr = f"{th if th != 'default' else 'd' + str(r['resolved_threads'])}{'' if r['spin'] else 's'}"
+            print(f"{r['variant']:<10}{r['provider']:<21}{thr:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}"
+                  f"{r['p99_ms']:>7.2f}{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}{r['crop_ms']:>6.2f}{r['decode_ms']:>7.3f}"
+                  f"{r['python_other_ms']:>6.2f}{100 * r['outside_sessions_fraction']:>7.1f}%", flush=True)
     # ratios, all from this run
     cpu = {(r["variant"], r["threads"]): r for r in report["results"]
            if r.get("provider") == "CPUExecutionProvider" and "fps" in r and r.get("spin", True)}
@@ -476,11 +587,14 @@ def main(argv: list[str] | None = None) -> int:
         t = next((r for r in report["torch"] if r["threads"] == th), None)
         if ("fp32", th) in cpu and t:
             report["ratios"][f"ort_fp32_vs_torch_eager_threads{th}"] = cpu[("fp32", th)]["fps"] / t["fps"]
-        for v in ("int8", "int8s", "fp16"):
+        for v in ("int8", "int8h", "int8s", "fp16"):
             if (v, th) in cpu and ("fp32", th) in cpu:
                 report["ratios"][f"{v}_vs_fp32_threads{th}"] = cpu[(v, th)]["fps"] / cpu[("fp32", th)]["fps"]
         if report["peer"] and ("fp32", th) in cpu:
             report["ratios"][f"ort_fp32_vs_nanotrack_threads{th}"] = cpu[("fp32", th)]["fps"] / report["peer"]["fps"]
+    for v in sorted({v for v, _ in cpu}):  # does a second thread ever slow a variant down?
+        if (v, 1) in cpu and (v, 2) in cpu:
+            report["ratios"][f"{v}_threads2_vs_threads1"] = cpu[(v, 2)]["fps"] / cpu[(v, 1)]["fps"]
     def best_of(rows):
         rows = [r for r in rows if "fps" in r]
         return max(rows, key=lambda r: r["fps"]) if rows else None
@@ -495,13 +609,22 @@ def main(argv: list[str] | None = None) -> int:
         summary = {"best": pick(best), "tracker_default": pick(default) if default else None}
         if default:
             summary["default_vs_best"] = default["fps"] / best["fps"]
+            summary["default_vs_best_by_round"] = round_ratio(default, best)
         if report["peer"]:
             summary["best_vs_nanotrack"] = best["fps"] / report["peer"]["fps"]
+            summary["best_vs_nanotrack_by_round"] = round_ratio(best, report["peer"])
+            if default:
+                summary["default_vs_nanotrack_by_round"] = round_ratio(default, report["peer"])
         if base_best:
             summary["baseline_best"] = pick(base_best)
             summary["best_vs_baseline_best"] = best["fps"] / base_best["fps"]
+            summary["best_vs_baseline_best_by_round"] = round_ratio(best, base_best)
         report["summary"] = summary
-        print("summary: " + json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
+        print("summary: " + json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()
+                                        if not k.endswith("_by_round")}))
+        for k, v in summary.items():
+            if k.endswith("_by_round") and v:
+                print(f"  {k}: median {v['median']:.2f}x (min {v['min']:.2f}, max {v['max']:.2f}, {v['rounds']} rounds)")
     if report["ratios"]:
         print("ratios: " + ", ".join(f"{k} {v:.2f}x" for k, v in report["ratios"].items()))
     if args.configs:

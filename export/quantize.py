@@ -1,12 +1,15 @@
 #!/usr/bin/env python
 """Precision variants of an exported model pair (DESIGN.md section 5).
 
-    python export/quantize.py MODEL.onnx [--int8-dynamic] [--int8-static] [--fp16] [--calib-frames N]
+    python export/quantize.py MODEL.onnx [--int8-dynamic] [--int8-hybrid] [--int8-static] [--fp16] [--calib-frames N]
                               [--calib-dataset otb --calib-root DIR] [--static-ops MatMul,Conv]
 
 Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and the same model id:
 - ``<stem>.int8.onnx``: dynamic int8, MatMul only, QInt8 weights, after ``quant_pre_process``
   (quantizing the conv head or using QUInt8 measured slower here);
+- ``<stem>.int8h.onnx``: hybrid int8: the MatMuls dynamic as in ``.int8``, and the stem's
+  convolutions (``/patch_embed/``) static int8 (QLinearConv: uint8 activations, per-channel int8
+  weights), their activation ranges calibrated as for ``.int8s``; the head's convolutions stay fp32;
 - ``<stem>.int8s.onnx``: static QDQ int8 (``--static-ops``, default MatMul and Conv), calibrated on
   the crops the fp32 tracker makes while following real sequences (``--calib-dataset/--calib-root``,
   e.g. the training split) or, without them, synthetic night sequences;
@@ -110,6 +113,36 @@ def int8_dynamic(model: Path, per_channel: bool = False) -> Path:
     return _finish(_meta(model), out, _ntc(model), "int8-dynamic-per-channel" if per_channel else "int8-dynamic")
 
 
+def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root: str | None = None) -> Path:
+    """``.int8`` plus the stem's convolutions in static int8. Why: with the MatMuls in int8 the fp32
+    MobileNetV2 stem is a quarter of graph 1's time; onnxruntime's QLinearConv runs it in integer
+    arithmetic, while a dynamic scheme cannot (ConvInteger re-quantizes every activation)."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    feeds = calibration_crops(model, calib_frames, dataset=dataset, root=root)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.it = iter(feeds)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    out = model.with_name(model.stem + ".int8h.onnx")
+    with tempfile.TemporaryDirectory() as tmp:
+        pre, convs = Path(tmp) / "pre.onnx", Path(tmp) / "convs.onnx"
+        quant_pre_process(str(model), str(pre))
+        stem = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv" and "/patch_embed/" in n.name]
+        if not stem:
+            raise SystemExit(f"{model}: no stem convolutions (/patch_embed/ Conv nodes) to quantize")
+        quantize_static(str(pre), str(convs), Reader(), quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
+                        nodes_to_quantize=stem, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        per_channel=True)
+        quantize_dynamic(str(convs), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8)
+    return _finish(_meta(model), out, _ntc(model), "int8-hybrid")
+
+
 def int8_static(model: Path, calib_frames: int, ops: tuple[str, ...] = ("MatMul", "Conv"),
                 dataset: str | None = None, root: str | None = None) -> Path:
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
@@ -153,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("model", type=Path, help="graph 1 (fp32) of an exported pair")
     ap.add_argument("--int8-dynamic", action="store_true")
     ap.add_argument("--per-channel", action="store_true", help="int8 dynamic: one weight scale per output column")
+    ap.add_argument("--int8-hybrid", action="store_true", help="int8 MatMuls (dynamic) and stem convolutions (static)")
     ap.add_argument("--int8-static", action="store_true")
     ap.add_argument("--fp16", action="store_true")
     ap.add_argument("--calib-frames", type=int, default=200)
@@ -162,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     variants = {
         "int8_dynamic": lambda: int8_dynamic(args.model, args.per_channel),
+        "int8_hybrid": lambda: int8_hybrid(args.model, args.calib_frames, args.calib_dataset, args.calib_root),
         "int8_static": lambda: int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")),
                                            args.calib_dataset, args.calib_root),
         "fp16": lambda: fp16(args.model),

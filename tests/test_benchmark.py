@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -30,10 +32,47 @@ def test_fps_benchmark_writes_json(micro_export, tmp_path):
     for key in ("fps", "p50_ms", "p90_ms", "p99_ms", "graph1_ms", "ntc_ms", "crop_ms", "decode_ms",
                 "outside_sessions_fraction"):
         assert row[key] >= 0 or key == "python_other_ms"
-    assert row["frames"] == 12
+    assert row["frames"] == 12 and rep["rounds"] == 5 and len(row["round_fps"]) == 5
+    assert rep["summary"]["default_vs_best_by_round"]["rounds"] == 5
     assert rep["torch"] and rep["torch"][0]["fps"] > 0
     assert "ort_fp32_vs_torch_eager_threads1" in rep["ratios"]
     assert "graph1_p50_ms_iobinding" in rep["ablations"]
+
+
+@pytest.mark.parametrize("n, rounds, expected", [(12, 5, [3, 3, 2, 2, 2]), (10, 5, [2] * 5), (3, 1, [3]), (2, 4, [1, 1, 0, 0])])
+def test_fps_rounds_split_frames_evenly(n, rounds, expected):
+    fps = _fps_module()
+    assert fps.chunks(n, rounds) == expected
+
+
+def test_fps_rows_take_turns_in_rotating_order():
+    fps = _fps_module()
+    order = []
+
+    class Row:
+        def __init__(self, name):
+            self.name = name
+
+        def run(self, n):
+            order.append((self.name, n))
+
+    fps.run_rounds([(Row("a"), 4), (Row("b"), 2), (Row("c"), 3)], 2, log=lambda *a, **k: None)
+    assert order == [("a", 2), ("b", 1), ("c", 2), ("b", 1), ("c", 1), ("a", 2)]
+
+
+@pytest.mark.parametrize("a, b, median, lo, hi", [([2, 4, 6], [1, 2, 2], 2.0, 2.0, 3.0), ([1.0], [4.0], 0.25, 0.25, 0.25)])
+def test_fps_round_ratio(a, b, median, lo, hi):
+    r = _fps_module().round_ratio({"round_fps": a}, {"round_fps": b})
+    assert (r["median"], r["min"], r["max"], r["rounds"]) == (median, lo, hi, len(a))
+
+
+def _fps_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fps_bench", ROOT / "benchmarks" / "fps.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def test_soak_benchmark_writes_windows_and_thread_check(micro_export, tmp_path):

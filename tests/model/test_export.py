@@ -142,8 +142,12 @@ def _quantize_module():
     return mod
 
 
-@pytest.mark.parametrize("per_channel, precision", [(False, "int8-dynamic"), (True, "int8-dynamic-per-channel")])
-def test_int8_dynamic_keeps_metadata_and_the_maps(tmp_path, edge_export, per_channel, precision):
+@pytest.mark.parametrize("variant, precision, suffix, int8_ops", [
+    ("dynamic", "int8-dynamic", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}),
+    ("per_channel", "int8-dynamic-per-channel", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}),
+    ("hybrid", "int8-hybrid", "int8h", {"QLinearConv"}),
+])
+def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant, precision, suffix, int8_ops):
     import shutil
 
     from matrack_rt.session import OnnxModel, encode_templates
@@ -152,10 +156,16 @@ def test_int8_dynamic_keeps_metadata_and_the_maps(tmp_path, edge_export, per_cha
     src = tmp_path / "edge.onnx"
     shutil.copyfile(g1, src)
     shutil.copyfile(g1.with_name("edge.ntc.onnx"), tmp_path / "edge.ntc.onnx")
-    out = _quantize_module().int8_dynamic(src, per_channel)
-    assert out.name == "edge.int8.onnx" and out.with_name("edge.int8.ntc.onnx").is_file()
-    ops = {n.op_type for n in onnx.load(str(out)).graph.node}
-    assert "MatMulInteger" in ops or "DynamicQuantizeMatMul" in ops
+    q = _quantize_module()
+    out = {"dynamic": lambda: q.int8_dynamic(src), "per_channel": lambda: q.int8_dynamic(src, True),
+           "hybrid": lambda: q.int8_hybrid(src, calib_frames=8)}[variant]()
+    assert out.name == f"edge.{suffix}.onnx" and out.with_name(f"edge.{suffix}.ntc.onnx").is_file()
+    nodes = onnx.load(str(out)).graph.node
+    assert {n.op_type for n in nodes} & int8_ops
+    if variant == "hybrid":  # the stem's convolutions in int8, the head's in fp32, the MatMuls dynamic
+        assert all("/head/" in n.name for n in nodes if n.op_type == "Conv")
+        assert any(n.op_type == "QLinearConv" and "/patch_embed/" in n.name for n in nodes)
+        assert {n.op_type for n in nodes} & {"DynamicQuantizeMatMul", "MatMulInteger"}
     fp32, int8 = OnnxModel(src), OnnxModel(out)
     props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert props["matrack_rt.precision"] == precision
