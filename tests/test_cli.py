@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -7,6 +8,8 @@ import pytest
 
 from matrack_rt.cli import main
 from matrack_rt.errors import MATrackError
+from matrack_rt.eval.datasets import load_dataset
+from matrack_rt.eval.metrics import ope_scores, target_size_px
 from matrack_rt.synth import SceneConfig, make_sequence, write_dataset
 
 SMALL = SceneConfig(width=160, height=120, backgrounds="procedural")
@@ -99,10 +102,18 @@ def test_eval_writes_results_resumes_and_report_recomputes(micro_export, tmp_pat
     assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--tracker", "static",
                  "--results", str(results), "--quiet"]) == 0
     capsys.readouterr()
-    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--json", str(tmp_path / "t.json")]) == 0
+    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--json", str(tmp_path / "t.json"),
+                 "--per-sequence"]) == 0
     out = capsys.readouterr().out
-    assert "ours" in out and "FirstBox" in out
-    assert (tmp_path / "t.json").is_file()
+    assert "ours" in out and "FirstBox" in out and all(n in out for n in names) and "size px" in out
+    table = json.loads((tmp_path / "t.json").read_text())
+    # per-sequence scores are each sequence's own OPE numbers; the size bins cover every sequence once
+    seqs = {s.name: s for s in load_dataset("synthetic", root)}
+    for row in table["FirstBox"]["per_sequence"]:
+        gt = seqs[row["name"]].ground_truth
+        assert row["auc"] == pytest.approx(ope_scores(np.repeat(gt[:1], len(gt), 0), gt)["auc"])
+        assert row["target_size_px"] == pytest.approx(target_size_px(gt))
+    assert sum(b["sequences"] for b in table["ours"]["by_target_size"].values()) == len(names)
 
 
 def test_opencv_mil_runs_through_the_runner(tmp_path):

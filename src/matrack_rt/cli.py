@@ -109,10 +109,12 @@ def cmd_eval(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .eval.runner import format_table, report, save_plots
+    from .eval.runner import format_breakdown, format_table, report, save_plots
 
     table = report(args.results, args.dataset, args.root, args.sequences, args.trackers, args.restarts)
     print(format_table(args.dataset, table))
+    if args.per_sequence:
+        print(format_breakdown(table))
     if args.json:
         Path(args.json).write_text(json.dumps(
             {k: {m: (v.tolist() if isinstance(v, np.ndarray) else v) for m, v in s.items()} for k, s in table.items()},
@@ -265,7 +267,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", nargs="*")
     p.add_argument("--trackers", nargs="*", help="only these tracker folders")
     p.add_argument("--restarts", type=_positive_int, default=1, help="score the runs made with eval --restarts K")
-    p.add_argument("--json", help="also write the table (with curves) as JSON")
+    p.add_argument("--json", help="also write the table (with curves, per-sequence scores and the target-size breakdown) as JSON")
+    p.add_argument("--per-sequence", action="store_true",
+                   help="also print AUC per sequence (with its median target size) and per target-size bin")
     p.add_argument("--plots", help="write success/precision PNGs to this folder (needs matplotlib)")
     p.set_defaults(func=cmd_report)
 

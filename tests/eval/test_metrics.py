@@ -4,7 +4,7 @@ import pytest
 from matrack_rt.errors import InvalidBoxError
 from matrack_rt.eval.metrics import (
     NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS, center_distances,
-    dataset_scores, ope_scores, overlap_ratio, success_curve,
+    dataset_scores, ope_scores, overlap_ratio, scores_by_size, size_bin_label, success_curve, target_size_px,
 )
 
 
@@ -127,3 +127,32 @@ def test_dataset_scores_average_sequences():
     assert d["auc_sem"] == pytest.approx(abs(a["auc"] - b["auc"]) / 2)
     assert dataset_scores([a])["auc_sem"] == 0.0
     np.testing.assert_allclose(d["success_curve"], (a["success_curve"] + b["success_curve"]) / 2)
+
+
+@pytest.mark.parametrize("gt, expected", [
+    ([[0, 0, 4, 9]], 6.0),                                   # sqrt(4 * 9)
+    ([[0, 0, 4, 4], [0, 0, 0, 0], [5, 5, 16, 16]], 10.0),    # invisible frames do not count; median of 4, 16
+    ([[0, 0, 2, 2], [0, 0, 3, 3], [0, 0, 30, 30]], 3.0),     # a median, not a mean
+])
+def test_target_size_px(gt, expected):
+    assert target_size_px(np.array(gt, float)) == pytest.approx(expected)
+
+
+def test_target_size_of_a_sequence_never_visible_is_an_error():
+    with pytest.raises(InvalidBoxError, match="no visible"):
+        target_size_px(np.zeros((3, 4)))
+
+
+@pytest.mark.parametrize("size, label", [(0.5, "<8"), (7.99, "<8"), (8.0, "8-16"), (15.9, "8-16"), (16, "16-32"),
+                                         (32.0, ">=32"), (400, ">=32")])
+def test_size_bin_label(size, label):
+    assert size_bin_label(size) == label
+
+
+def test_scores_by_size_averages_within_bins_and_skips_empty_ones():
+    per = [{"auc": 0.2, "precision": 0.4, "target_size_px": 5}, {"auc": 0.4, "precision": 0.6, "target_size_px": 7},
+           {"auc": 0.9, "precision": 1.0, "target_size_px": 50}]
+    out = scores_by_size(per)
+    assert list(out) == ["<8", ">=32"]
+    assert out["<8"] == {"sequences": 2, "auc": pytest.approx(0.3), "precision": pytest.approx(0.5)}
+    assert out[">=32"]["sequences"] == 1 and out[">=32"]["auc"] == pytest.approx(0.9)

@@ -116,3 +116,39 @@ def dataset_scores(per_sequence: list[dict]) -> dict:
     for k in ("success_curve", "precision_curve", "norm_precision_curve"):
         out[k] = np.mean([s[k] for s in per_sequence], axis=0)
     return out
+
+
+# Target-size bins of the breakdown (px, the geometric mean of w and h): under 8 px is what UAV
+# benchmarks call a tiny object, where a one-pixel error already costs a large share of the IoU.
+SIZE_BIN_EDGES = (8.0, 16.0, 32.0)
+
+
+def target_size_px(gt: np.ndarray) -> float:
+    """A sequence's typical target size: the median of sqrt(w * h) over its visible boxes."""
+    gt = np.asarray(gt, float).reshape(-1, 4)
+    visible = (gt[:, 2] > 0) & (gt[:, 3] > 0)
+    if not visible.any():
+        raise InvalidBoxError("no visible ground-truth box: the target size is undefined")
+    return float(np.median(np.sqrt(gt[visible, 2] * gt[visible, 3])))
+
+
+def size_bin_label(size: float, edges: tuple[float, ...] = SIZE_BIN_EDGES) -> str:
+    """``"<8"``, ``"8-16"``, ..., ``">=32"`` for the default edges."""
+    if size < edges[0]:
+        return f"<{edges[0]:g}"
+    for lo, hi in zip(edges, edges[1:]):
+        if size < hi:
+            return f"{lo:g}-{hi:g}"
+    return f">={edges[-1]:g}"
+
+
+def scores_by_size(per_sequence: list[dict], edges: tuple[float, ...] = SIZE_BIN_EDGES) -> dict[str, dict]:
+    """Mean AUC / precision of the sequences in each target-size bin (by ``target_size_px``), with
+    their count; bins without sequences are left out. Entries need ``auc``, ``precision`` and
+    ``target_size_px``."""
+    bins: dict[str, list[dict]] = {}
+    for s in sorted(per_sequence, key=lambda s: s["target_size_px"]):
+        bins.setdefault(size_bin_label(s["target_size_px"], edges), []).append(s)
+    return {label: {"sequences": len(v), "auc": float(np.mean([s["auc"] for s in v])),
+                    "precision": float(np.mean([s["precision"] for s in v]))} for label, v in bins.items()}
+

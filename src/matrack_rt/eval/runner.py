@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from .datasets import Sequence, load_dataset, read_boxes, restart_segments
-from .metrics import dataset_scores, mean_of_runs, ope_scores
+from .metrics import dataset_scores, mean_of_runs, ope_scores, scores_by_size, target_size_px
 from .trackers import TrackerSpec
 
 
@@ -125,7 +125,11 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
                 frames += len(t) - 1
                 seconds += float(t[1:].sum())
         per_seq.append(mean_of_runs(per_segment))
+        per_seq[-1].update(name=seq.name, target_size_px=target_size_px(seq.ground_truth))
     scores = dataset_scores(per_seq)
+    scores["per_sequence"] = [{k: s[k] for k in ("name", "auc", "precision", "norm_precision", "target_size_px")}
+                              for s in per_seq]
+    scores["by_target_size"] = scores_by_size(per_seq)
     scores["fps"] = frames / seconds if seconds > 0 else float("nan")
     scores["sequences"] = len(seqs)
     scores["restarts"] = restarts
@@ -152,6 +156,21 @@ def format_table(dataset: str, table: dict[str, dict]) -> str:
     for name, s in sorted(table.items(), key=lambda kv: -kv[1]["auc"]):
         lines.append(f"{name:<26}{100 * s['precision']:>7.1f}{100 * s['norm_precision']:>8.1f}"
                      f"{100 * s['auc']:>7.1f}{100 * s.get('auc_sem', 0.0):>7.1f}{s['fps']:>11.1f}")
+    return "\n".join(lines)
+
+
+def format_breakdown(table: dict[str, dict]) -> str:
+    """AUC (x100) per sequence (with its target size) and per target-size bin, one column per tracker."""
+    names = sorted(table, key=lambda n: -table[n]["auc"])
+    seqs = sorted(table[names[0]]["per_sequence"], key=lambda s: s["target_size_px"])
+    auc = {n: {s["name"]: s["auc"] for s in table[n]["per_sequence"]} for n in names}
+    head = f"{'sequence':<28}{'size px':>8}" + "".join(f"{n[:14]:>15}" for n in names)
+    lines = [head] + [f"{s['name'][:27]:<28}{s['target_size_px']:>8.1f}" + "".join(f"{100 * auc[n][s['name']]:>15.1f}" for n in names)
+                      for s in seqs]
+    lines.append(f"{'target size bin':<28}{'seqs':>8}" + "".join(f"{'':>15}" for _ in names))
+    for label, b in table[names[0]]["by_target_size"].items():
+        lines.append(f"{label + ' px':<28}{b['sequences']:>8}" + "".join(f"{100 * table[n]['by_target_size'][label]['auc']:>15.1f}"
+                                                                      for n in names))
     return "\n".join(lines)
 
 
