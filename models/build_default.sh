@@ -28,6 +28,7 @@ python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models -
   --update-band 0.3,0.8
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
 python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
+python export/quantize.py models/matrack_edge.onnx --int8-hybrid --calib-dataset otb --calib-root ../shared/data/real/train
 python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_real.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
@@ -53,7 +54,7 @@ for spec in "matrack models/matrack_edge.onnx MATrack-edge" "matrack models/matr
 done
 matrack-rt report results/dev --dataset otb --root "$dev" --json benchmarks/results/eval/dev.json
 matrack-rt report results/dev --dataset otb --root "$dev" --restarts 5 --json benchmarks/results/eval/dev_restarts5.json
-matrack-rt report results/synth --dataset synthetic --root data/synth_night_eval --json benchmarks/results/eval/synth.json
+matrack-rt report results/synth --dataset synthetic --root data/synth_night_eval --json benchmarks/results/eval/synth.json --per-sequence
 matrack-rt report results/dev_night_s0 --dataset uavdark135 --root data/dev_night --json benchmarks/results/eval/dev_night.json
 for sd in 1 2; do
   matrack-rt report results/dev_night_s$sd --dataset uavdark135 --root data/dev_night_s$sd --json benchmarks/results/eval/dev_night_seed$sd.json
@@ -70,13 +71,11 @@ done
 # 5. speed on a quiet machine, side by side in one run with NanoTrack and the previous shipped model
 #    (edge_patch, from scratch, commit 07808ca: its files are graph format 1, so its committed compact
 #    checkpoint was exported again with today's exporter in step 3, lost threshold 0.1 as it shipped);
-#    --raw-graphs times the session-2 graph (format 1, same architecture) beside today's graph 1
-mkdir -p runs/v1 && git show e6bd71c:models/matrack_edge.int8.onnx > runs/v1/matrack_edge.int8.onnx
-git show e6bd71c:models/matrack_edge.onnx > runs/v1/matrack_edge.onnx
+#    rows take turns over 10 rounds so that a drifting host slows all of them alike
 python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
-  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8 \
-  --backends openvino,openvino-bf16,opencv --profile --configs base,edge \
-  --raw-graphs "format1 int8 (e6bd71c)=runs/v1/matrack_edge.int8.onnx,format1 fp32 (e6bd71c)=runs/v1/matrack_edge.onnx,format2 fp32=models/matrack_edge.onnx" \
-  --json benchmarks/results/fps_cpu_edge_real.json
+  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8,int8h \
+  --backends openvino,openvino-bf16,opencv --profile --configs base,edge --frames 500 --rounds 10 \
+  --json benchmarks/results/fps_cpu_session5.json
 python benchmarks/soak.py --model models/matrack_edge.onnx --json benchmarks/results/soak_cpu.json
-rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx   # measured slower: not shipped
+# measured and not shipped: .int8s slower; .int8h no faster end to end and 1-7 AUC points below fp32
+rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx models/matrack_edge.int8h.onnx models/matrack_edge.int8h.ntc.onnx

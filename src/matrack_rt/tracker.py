@@ -29,9 +29,9 @@ from .errors import (
 from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, rect_from_box
 from .session import ModelMetadata, OnnxModel, encode_templates
 
-# The int8 variant (dynamic int8 MatMuls): on dev/ its AUC is within a point of the fp32 graph
-# (58.4 vs 58.1 one pass, 50.1 vs 49.8 with 5 restarts, 47.3 vs 47.1 synthetic) and it is the
-# fastest variant (models/MODEL_CARD.md).
+# The int8 variant (dynamic int8 MatMuls): its AUC is within about a point of the fp32 graph
+# (57.0 vs 56.6 on dev/ one pass, 53.3 vs 52.2 with 5 restarts, 48.1 vs 47.9 synthetic) and it is
+# the fastest variant (models/MODEL_CARD.md).
 DEFAULT_MODEL_FILE = "matrack_edge.int8.onnx"
 DEFAULT_LOST_THRESHOLD = 0.2
 

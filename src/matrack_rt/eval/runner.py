@@ -164,12 +164,13 @@ def format_breakdown(table: dict[str, dict]) -> str:
     names = sorted(table, key=lambda n: -table[n]["auc"])
     seqs = sorted(table[names[0]]["per_sequence"], key=lambda s: s["target_size_px"])
     auc = {n: {s["name"]: s["auc"] for s in table[n]["per_sequence"]} for n in names}
-    head = f"{'sequence':<28}{'size px':>8}" + "".join(f"{n[:14]:>15}" for n in names)
-    lines = [head] + [f"{s['name'][:27]:<28}{s['target_size_px']:>8.1f}" + "".join(f"{100 * auc[n][s['name']]:>15.1f}" for n in names)
+    w = {n: max(8, len(n) + 2) for n in names}  # whole names: trackers often share a long prefix
+    head = f"{'sequence':<28}{'size px':>8}" + "".join(f"{n:>{w[n]}}" for n in names)
+    lines = [head] + [f"{s['name'][:27]:<28}{s['target_size_px']:>8.1f}" + "".join(f"{100 * auc[n][s['name']]:>{w[n]}.1f}" for n in names)
                       for s in seqs]
-    lines.append(f"{'target size bin':<28}{'seqs':>8}" + "".join(f"{'':>15}" for _ in names))
+    lines.append(f"{'target size bin':<28}{'seqs':>8}")
     for label, b in table[names[0]]["by_target_size"].items():
-        lines.append(f"{label + ' px':<28}{b['sequences']:>8}" + "".join(f"{100 * table[n]['by_target_size'][label]['auc']:>15.1f}"
+        lines.append(f"{label + ' px':<28}{b['sequences']:>8}" + "".join(f"{100 * table[n]['by_target_size'][label]['auc']:>{w[n]}.1f}"
                                                                       for n in names))
     return "\n".join(lines)
 
