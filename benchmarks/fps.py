@@ -67,13 +67,13 @@ class TimedBackend:
         self.metadata = inner.metadata
         self.g1: list[float] = []
         self.ntc: list[float] = []
-        self.maps: list[dict] = []
+        self.last_maps: dict | None = None  # graph 1's latest outputs (the decode is re-timed on them)
 
     def run_graph1(self, tokens, x):
         t = time.perf_counter()
         out = self.inner.run_graph1(tokens, x)
         self.g1.append(time.perf_counter() - t)
-        self.maps.append(out)
+        self.last_maps = out
         return out
 
     def run_ntc(self, st, dt, zs, zd):
@@ -175,7 +175,7 @@ class TrackerRow(ClipRow):
 
     def track_one(self, f, record: bool) -> float:
         timed = self.timed
-        prev = np.array(self.tracker.last_result.box)
+        prev = self.tracker.last_result.box if record else None  # where this frame's search crop is taken
         n_g1, n_ntc = len(timed.g1), len(timed.ntc)
         t = time.perf_counter()
         self.tracker.track(f)
@@ -187,13 +187,12 @@ class TrackerRow(ClipRow):
         # the crop and the decode of this very frame, re-run standalone to time them
         m = self.backend.metadata
         t = time.perf_counter()
-        crop(f, crop_info(prev, m.search_factor, m.search_size, m.search_min_side))[None]
+        crop(f, crop_info(np.array(prev), m.search_factor, m.search_size, m.search_min_side))[None]
         self.crops.append(time.perf_counter() - t)
-        out = timed.maps[-1]
+        out = timed.last_maps
         t = time.perf_counter()
         decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.tracker.window)
         self.decodes.append(time.perf_counter() - t)
-        del timed.maps[:-1]  # only the latest maps are read
         return dt
 
     def result(self) -> dict:
@@ -483,6 +482,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", action="store_true", help="onnxruntime's per-operator profile of graph 1 (1 thread)")
     ap.add_argument("--json", type=Path, help="write all results here")
     args = ap.parse_args(argv)
+    if args.rounds < 1 or args.frames < 1:
+        ap.error(f"--rounds and --frames must be at least 1, got {args.rounds} and {args.frames}")
 
     def split_variant(path: Path) -> tuple[Path, str]:
         """(the pair's fp32 graph, the variant ``path`` is)."""
@@ -520,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"model {model} | {source} | {args.frames} frames after {args.warmup} warm-up")
     hdr = f"{'variant':<10}{'provider':<21}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
     # Build every row first (sessions stay open), then time them taking turns: see ClipRow.
-    rows: list[tuple[dict, ClipRow, int]] = []  # (the row's JSON fields, the row, frames to time)
+    rows: list[tuple[str, dict, ClipRow, int]] = []  # (kind: ours/torch/peer, the row's JSON fields, the row, frames)
     for v, path in runs.items():
         for prov in providers:
             for th, spin in ((t, sp) for t in threads for sp in spins):
@@ -531,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
                     report["results"].append({"variant": v, "provider": prov, "threads": th, "error": str(exc)})
                     continue
                 label = "default" if th is None else th
-                rows.append(({"variant": v, "model": path.name, "provider": prov, "threads": label,
+                rows.append(("ours", {"variant": v, "model": path.name, "provider": prov, "threads": label,
                               "resolved_threads": om.intra_op_threads, "spin": spin, "precision": om.metadata.precision},
                              TrackerRow(om, frames, box, args.warmup), args.frames))
     for kind in [b for b in args.backends.split(",") if b]:
@@ -544,32 +545,31 @@ def main(argv: list[str] | None = None) -> int:
             report["results"].append({"variant": "fp32", "provider": kind, "threads": 1, "error": str(exc)})
             print(f"{kind}: {exc}")
             continue
-        rows.append(({"variant": "bf16" if kind == "openvino-bf16" else "fp32", "model": model.name, "provider": kind,
+        rows.append(("ours", {"variant": "bf16" if kind == "openvino-bf16" else "fp32", "model": model.name, "provider": kind,
                       "threads": 1, "resolved_threads": 1, "spin": True, "precision": getattr(be, "precision", "f32")},
                      TrackerRow(be, frames, box, args.warmup), args.frames))
     if not args.no_torch:
         try:
             backend = torch_backend_for(OnnxModel(model, providers=["CPUExecutionProvider"]).metadata)
             for th in sorted({t for t in threads if t}):
-                rows.append(({"variant": "torch-eager", "threads": th}, TorchRow(th, backend, frames, box, min(10, args.warmup)),
+                rows.append(("torch", {"variant": "torch-eager", "threads": th}, TorchRow(th, backend, frames, box, min(10, args.warmup)),
                              max(10, args.frames // 3)))
         except ImportError:
             print("torch not installed: no torch reference row")
     if args.peer_nanotrack:
-        rows.append(({"name": "cv2.TrackerNano (NanoTrack v2)", "variant": "peer"},
+        rows.append(("peer", {"name": "cv2.TrackerNano (NanoTrack v2)"},
                      NanoTrackRow(args.peer_nanotrack, frames, box, args.warmup), args.frames))
-    rounds = max(1, min(args.rounds, min((n for _, _, n in rows), default=1)))
+    rounds = min(args.rounds, min((n for *_, n in rows), default=1))  # no empty turns
     report["rounds"] = rounds
     print(f"{len(rows)} rows, {rounds} rounds of turns")
-    run_rounds([(row, n) for _, row, n in rows], rounds)
+    run_rounds([(row, n) for *_, row, n in rows], rounds)
     print(hdr)
-    for fields, row, _ in rows:
+    for kind, fields, row, _ in rows:
         r = {**fields, **row.result()}
-        if fields["variant"] == "peer":
-            del r["variant"]
+        if kind == "peer":
             report["peer"] = r
             print(f"{'peer':<7}{'cv2.TrackerNano':<24}{'':>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}{r['p99_ms']:>7.2f}")
-        elif fields["variant"] == "torch-eager":
+        elif kind == "torch":
             report["torch"].append(r)
             print(f"{'torch':<7}{'eager (reference)':<24}{r['threads']:>4}{r['fps']:>8.1f}{r['p50_ms']:>7.2f}{r['p90_ms']:>7.2f}"
                   f"{r['p99_ms']:>7.2f}{r['graph1_ms']:>8.2f}{r['ntc_ms']:>6.2f}", flush=True)

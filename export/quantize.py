@@ -98,6 +98,20 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str
     return feeds[:frames]
 
 
+def _calibration_reader(feeds: list[dict[str, np.ndarray]]):
+    """onnxruntime's calibration interface over recorded graph-1 feeds (static and hybrid int8)."""
+    from onnxruntime.quantization import CalibrationDataReader
+
+    class Reader(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.it = iter(feeds)
+
+        def get_next(self):
+            return next(self.it, None)
+
+    return Reader()
+
+
 def int8_dynamic(model: Path, per_channel: bool = False) -> Path:
     """MatMul weights to int8 (one scale per tensor, or per output column with ``per_channel``),
     activations quantized on the fly; convolutions stay fp32."""
@@ -117,18 +131,10 @@ def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root
     """``.int8`` plus the stem's convolutions in static int8. Why: with the MatMuls in int8 the fp32
     MobileNetV2 stem is a quarter of graph 1's time; onnxruntime's QLinearConv runs it in integer
     arithmetic, while a dynamic scheme cannot (ConvInteger re-quantizes every activation)."""
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_dynamic, quantize_static
+    from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    feeds = calibration_crops(model, calib_frames, dataset=dataset, root=root)
-
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.it = iter(feeds)
-
-        def get_next(self):
-            return next(self.it, None)
-
+    reader = _calibration_reader(calibration_crops(model, calib_frames, dataset=dataset, root=root))
     out = model.with_name(model.stem + ".int8h.onnx")
     with tempfile.TemporaryDirectory() as tmp:
         pre, convs = Path(tmp) / "pre.onnx", Path(tmp) / "convs.onnx"
@@ -136,7 +142,7 @@ def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root
         stem = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv" and "/patch_embed/" in n.name]
         if not stem:
             raise SystemExit(f"{model}: no stem convolutions (/patch_embed/ Conv nodes) to quantize")
-        quantize_static(str(pre), str(convs), Reader(), quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
+        quantize_static(str(pre), str(convs), reader, quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
                         nodes_to_quantize=stem, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                         per_channel=True)
         quantize_dynamic(str(convs), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8)
@@ -145,23 +151,15 @@ def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root
 
 def int8_static(model: Path, calib_frames: int, ops: tuple[str, ...] = ("MatMul", "Conv"),
                 dataset: str | None = None, root: str | None = None) -> Path:
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    feeds = calibration_crops(model, calib_frames, dataset=dataset, root=root)
-
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.it = iter(feeds)
-
-        def get_next(self):
-            return next(self.it, None)
-
+    reader = _calibration_reader(calibration_crops(model, calib_frames, dataset=dataset, root=root))
     out = model.with_name(model.stem + ".int8s.onnx")
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(model), str(pre))
-        quantize_static(str(pre), str(out), Reader(), quant_format=QuantFormat.QDQ, op_types_to_quantize=list(ops),
+        quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, op_types_to_quantize=list(ops),
                         activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, per_channel=True)
     return _finish(_meta(model), out, _ntc(model), "int8-static-qdq")
 

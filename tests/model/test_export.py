@@ -142,12 +142,15 @@ def _quantize_module():
     return mod
 
 
-@pytest.mark.parametrize("variant, precision, suffix, int8_ops", [
-    ("dynamic", "int8-dynamic", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}),
-    ("per_channel", "int8-dynamic-per-channel", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}),
-    ("hybrid", "int8-hybrid", "int8h", {"QLinearConv"}),
+# tol: how far the maps may move on random crops; the static variants' activation ranges come from
+# only 8 calibration frames here, so they get a looser bound (shipped variants are judged by AUC drift)
+@pytest.mark.parametrize("variant, precision, suffix, int8_ops, tol", [
+    ("dynamic", "int8-dynamic", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
+    ("per_channel", "int8-dynamic-per-channel", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
+    ("hybrid", "int8-hybrid", "int8h", {"QLinearConv"}, 0.1),
+    ("static", "int8-static-qdq", "int8s", {"QuantizeLinear"}, 0.1),
 ])
-def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant, precision, suffix, int8_ops):
+def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant, precision, suffix, int8_ops, tol):
     import shutil
 
     from matrack_rt.session import OnnxModel, encode_templates
@@ -158,7 +161,7 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
     shutil.copyfile(g1.with_name("edge.ntc.onnx"), tmp_path / "edge.ntc.onnx")
     q = _quantize_module()
     out = {"dynamic": lambda: q.int8_dynamic(src), "per_channel": lambda: q.int8_dynamic(src, True),
-           "hybrid": lambda: q.int8_hybrid(src, calib_frames=8)}[variant]()
+           "hybrid": lambda: q.int8_hybrid(src, calib_frames=8), "static": lambda: q.int8_static(src, 8)}[variant]()
     assert out.name == f"edge.{suffix}.onnx" and out.with_name(f"edge.{suffix}.ntc.onnx").is_file()
     nodes = onnx.load(str(out)).graph.node
     assert {n.op_type for n in nodes} & int8_ops
@@ -178,7 +181,7 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
     b = int8.run_graph1(encode_templates(int8, zs, zd), x)
     # quantized, so not exact: the maps stay close (the shipped variants are judged by AUC drift)
     for k in ("score_map", "size_map", "offset_map"):
-        assert np.abs(a[k] - b[k]).max() < 0.05, k
+        assert np.abs(a[k] - b[k]).max() < tol, k
         assert not np.array_equal(a[k], b[k])  # it did quantize something
 
 
