@@ -1,10 +1,12 @@
 #!/usr/bin/env python
 """Does the NTC earn its place? Track a dataset with template updates on (the model's band), off,
 and with the paper's literal band (0.3, 0.8), on the same frames; report AUC, how often the NTC
-ran and how often it replaced the template. Optionally sweep the lost-target threshold first.
+ran and how often it replaced the template. Optionally sweep the lost-target handling first: the
+threshold, then the lost-target search (``Tracker(lost_search=LostSearch(growth, max_scale, delay))``)
+at the best one.
 
     python benchmarks/ntc_ablation.py MODEL.onnx --dataset otb --root ../shared/data/real/dev \
-        [--lost-thresholds 0,0.1,0.2] [--restarts K] [--json out.json]
+        [--lost-thresholds 0,0.1,0.2] [--lost-searches 1:1:0,1.5:3:3] [--restarts K] [--json out.json]
 
 The NTC graph runs every ``min_update_interval`` frames while the target is not lost; the update
 rate is updates / NTC runs. ``--restarts K`` runs every arm K times per sequence from later start
@@ -14,6 +16,7 @@ frames (``matrack-rt eval --restarts``): a steadier comparison of the arms on th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -21,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from matrack_rt import OnnxModel, Tracker
+from matrack_rt import ConfigError, LostSearch, OnnxModel, Tracker
 from matrack_rt.eval import dataset_scores, ope_scores
 from matrack_rt.eval.datasets import load_dataset, restart_segments
 from matrack_rt.eval.metrics import mean_of_runs
@@ -67,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--root", required=True)
     ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on)")
+    ap.add_argument("--lost-searches", help="lost-target searches to sweep next, comma-separated "
+                                            "growth:max_scale:delay (1:1:0 = hold still)")
     ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
     ap.add_argument("--restarts", type=int, default=1, help="runs per sequence from later starts (1 = one pass)")
     ap.add_argument("--json", help="write the result here too")
@@ -80,6 +85,13 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= low < high <= 1:
             ap.error(f"--bands: {item!r} needs 0 <= low < high <= 1")
         bands.append((low, high))
+    searches = []
+    for item in (args.lost_searches.split(",") if args.lost_searches else []):
+        try:
+            growth, max_scale, delay = item.split(":")
+            searches.append(LostSearch(float(growth), float(max_scale), int(delay)))
+        except (ValueError, ConfigError) as exc:
+            ap.error(f"--lost-searches: {item!r} is not growth:max_scale:delay ({exc})")
     if args.restarts < 1:
         ap.error(f"--restarts must be >= 1, got {args.restarts}")
 
@@ -95,6 +107,13 @@ def main(argv: list[str] | None = None) -> int:
         res["lost_threshold_sweep"] = {str(k): v for k, v in sweep.items()}
         options["lost_threshold"] = max(sweep, key=lambda k: (sweep[k], -k))
         res["lost_threshold"] = options["lost_threshold"]
+    if searches:
+        sweep = {ls: run_arm(model, seqs, frames, args.restarts, lost_search=ls, **options)["auc"] for ls in searches}
+        res["lost_search_sweep"] = {f"{k.growth:g}:{k.max_scale:g}:{k.delay}": v for k, v in sweep.items()}
+        # a tie goes to the narrower, later search
+        best = max(sweep, key=lambda k: (sweep[k], -k.max_scale, -k.growth, k.delay))
+        options["lost_search"] = best
+        res["lost_search"] = dataclasses.asdict(best)
     res["updates_on"] = run_arm(model, seqs, frames, args.restarts, **options)
     res["updates_off"] = run_arm(model, seqs, frames, args.restarts, template_updates=False, **options)
     res["paper_band"] = run_arm(model, seqs, frames, args.restarts, update_band=(0.3, 0.8), **options)

@@ -3,6 +3,7 @@
 
     python export/export_onnx.py --config NAME (--checkpoint PATH | --random-init --seed N) --out DIR
                                  [--name FILE_STEM] [--opset 17] [--save-checkpoint] [--lost-threshold T]
+                                 [--lost-search GROWTH,MAX_SCALE,DELAY]
                                  [--update-band LOW,HIGH]
 
 Writes DIR/<stem>.onnx (graph 1: backbone + head) and DIR/<stem>.ntc.onnx (graph 2: NTC); <stem>
@@ -34,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset, 17..20")
     ap.add_argument("--save-checkpoint", action="store_true", help="also write the checkpoint exported from")
     ap.add_argument("--lost-threshold", type=float, help="recommended lost-target score threshold to store")
+    ap.add_argument("--lost-search", help="recommended lost-target search GROWTH,MAX_SCALE,DELAY to store "
+                                          "(matrack_rt.LostSearch)")
     ap.add_argument("--update-band", help="NTC update band LOW,HIGH the graphs recommend (default: the config's)")
     args = ap.parse_args(argv)
 
@@ -55,12 +58,26 @@ def main(argv: list[str] | None = None) -> int:
             model.config = dataclasses.replace(model.config, update_low=low, update_high=high)
         except (ValueError, ConfigError) as exc:
             ap.error(f"--update-band {args.update_band!r}: expected LOW,HIGH with 0 <= LOW < HIGH <= 1 ({exc})")
+    extra = {}
+    if args.lost_threshold is not None:
+        if not 0 <= args.lost_threshold < 1:
+            ap.error(f"--lost-threshold must be in [0, 1), got {args.lost_threshold}")
+        extra["matrack_rt.lost_threshold"] = repr(float(args.lost_threshold))
+    if args.lost_search:
+        from matrack_rt.errors import ConfigError
+        from matrack_rt.session import LostSearch
+
+        try:
+            growth, max_scale, delay = args.lost_search.split(",")
+            extra.update(LostSearch(float(growth), float(max_scale), int(delay)).to_props())
+        except (ValueError, ConfigError) as exc:
+            ap.error(f"--lost-search {args.lost_search!r}: expected GROWTH,MAX_SCALE,DELAY ({exc})")
     stem = args.name or f"matrack_{model.config.name}"
     g1, g2 = export_graphs(model, args.out / f"{stem}.onnx", opset=args.opset)
-    if args.lost_threshold is not None:
+    if extra:
         for path in (g1, g2):
             proto = onnx.load(str(path))
-            set_metadata(proto, {"matrack_rt.lost_threshold": repr(float(args.lost_threshold))})
+            set_metadata(proto, extra)
             onnx.save(proto, str(path))
     if args.save_checkpoint:
         save_checkpoint(args.out / f"{stem}.pt", model)

@@ -105,10 +105,15 @@ def _ntc_ablation(micro_export, tmp_path, frames, first_seed, *options):
 
 
 def test_ntc_ablation_reports_both_arms_on_the_same_frames(micro_export, tmp_path):
-    rep, _ = _ntc_ablation(micro_export, tmp_path, 15, 1_000_300, "--lost-thresholds", "0,0.2")
+    rep, _ = _ntc_ablation(micro_export, tmp_path, 15, 1_000_300, "--lost-thresholds", "0,0.2",
+                           "--lost-searches", "1:1:0,1.5:2:1")
     assert rep["updates_off"]["updates"] == 0 and rep["updates_off"]["ntc_runs"] == 0
     assert rep["updates_on"]["frames"] == rep["updates_off"]["frames"] == 2 * 14
     assert rep["updates_on"]["ntc_runs"] > 0 and set(rep["lost_threshold_sweep"]) == {"0.0", "0.2"}
+    assert set(rep["lost_search_sweep"]) == {"1:1:0", "1.5:2:1"}
+    best = max(rep["lost_search_sweep"].values())
+    chosen = "{growth:g}:{max_scale:g}:{delay}".format(**rep["lost_search"])
+    assert rep["lost_search_sweep"][chosen] == best
 
 
 def test_ntc_ablation_restarts_run_every_segment(micro_export, tmp_path):

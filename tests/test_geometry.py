@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from matrack_rt.geometry import (
-    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window,
+    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
 )
 
 
@@ -98,3 +98,16 @@ def test_clip_box(box, expected):
 
 def test_cxcywh_to_xywh():
     np.testing.assert_allclose(cxcywh_to_xywh([5, 5, 4, 2]), [3, 4, 4, 2])
+
+
+@pytest.mark.parametrize("lost_frames, growth, max_scale, expected", [
+    (0, 1.5, 3.0, 1.0),        # tracking: the ordinary region
+    (1, 1.5, 3.0, 1.5),
+    (2, 1.5, 3.0, 2.25),
+    (3, 1.5, 3.0, 3.0),        # 3.375 capped
+    (100_000, 1.5, 3.0, 3.0),  # a long loss neither overflows nor grows past the cap
+    (5, 1.0, 3.0, 1.0),        # growth 1: hold still
+    (5, 2.0, 1.0, 1.0),        # cap 1: hold still
+])
+def test_lost_search_scale(lost_frames, growth, max_scale, expected):
+    assert lost_search_scale(lost_frames, growth, max_scale) == pytest.approx(expected, abs=1e-12)

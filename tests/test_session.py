@@ -3,7 +3,7 @@ import shutil
 import numpy as np
 import pytest
 
-from matrack_rt import MATrackError, ModelFileError, ModelMismatchError, OnnxModel, Tracker
+from matrack_rt import LostSearch, MATrackError, ModelFileError, ModelMismatchError, OnnxModel, Tracker
 from matrack_rt.graph_io import ntc_path_for
 from matrack_rt.session import default_providers, encode_templates
 
@@ -166,3 +166,28 @@ def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_ex
     path.write_text("{ not json")
     assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == 0
     assert main(["calibrate", str(model), "--frames", "5", "--out", str(tmp_path / "no" / "dir.json")]) == 2
+
+
+GROWTH, MAX, DELAY = (f"matrack_rt.lost_search_{k}" for k in ("growth", "max_scale", "delay"))
+
+
+@pytest.mark.parametrize("extra, expected", [
+    ({}, None),
+    ({GROWTH: "1.5", MAX: "3.0", DELAY: "3"}, LostSearch(1.5, 3.0, 3)),
+    (LostSearch(1.25, 2.0, 0).to_props(), LostSearch(1.25, 2.0, 0)),  # what export writes, read back
+    ({GROWTH: "1.5", DELAY: "3"}, "lost_search_max_scale is missing"),
+    ({MAX: "3", DELAY: "3"}, "lost_search_growth is missing"),
+    ({GROWTH: "0.5", MAX: "3", DELAY: "0"}, "growth must be"),
+    ({GROWTH: "fast", MAX: "3", DELAY: "0"}, "malformed"),
+    ({GROWTH: "1.5", MAX: "3", DELAY: "1.5"}, "malformed"),
+])
+def test_lost_search_metadata(micro_export, extra, expected):
+    from matrack_rt.session import ModelMetadata
+
+    _, g1 = micro_export
+    props = {p.key: p.value for p in onnx.load(str(g1)).metadata_props} | extra
+    if isinstance(expected, str):
+        with pytest.raises(ModelFileError, match=expected):
+            ModelMetadata.from_props(props, "g1.onnx")
+    else:
+        assert ModelMetadata.from_props(props, "g1.onnx").lost_search == expected

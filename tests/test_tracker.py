@@ -6,7 +6,7 @@ import pytest
 
 from fakes import ScriptedBackend
 from matrack_rt import (
-    BoxTypeError, ConfigError, FrameTypeError, InvalidBoxError, InvalidFrameError, MATrackError,
+    BoxTypeError, ConfigError, LostSearch, FrameTypeError, InvalidBoxError, InvalidFrameError, MATrackError,
     NotInitializedError, OnnxModel, Tracker, TrackResult,
 )
 
@@ -149,6 +149,50 @@ def test_lost_target_keeps_the_box_and_recovers(rng):
     assert t.track(f).ok
 
 
+GONE = (0.05, (0, 0), (0.5, 0.5), 0.9)
+
+
+@pytest.mark.parametrize("lost_search, n_lost, side", [
+    (LostSearch(), 2, 80.0),            # hold still: the region of the last box
+    (LostSearch(1.5, 3.0), 1, 120.0),   # 80 x 1.5
+    (LostSearch(1.5, 3.0), 2, 180.0),   # 80 x 2.25
+    (LostSearch(1.5, 3.0), 5, 240.0),   # capped at 80 x 3
+    (LostSearch(1.5, 3.0, 2), 2, 80.0),   # the first 2 lost frames search where it was
+    (LostSearch(1.5, 3.0, 2), 3, 120.0),  # then it widens
+])
+def test_lost_search_widens_the_region_and_decodes_in_it(lost_search, n_lost, side, rng):
+    found = (0.9, (1, 3), (0.25, 0.125), 0.9)
+    t = Tracker(ScriptedBackend([GONE] * n_lost + [found]), hanning=False, lost_threshold=0.2,
+                lost_search=lost_search)
+    f = frame(rng, h=240, w=320)  # room for the widest region's box unclipped
+    t.init(f, (60, 40, 20, 20))
+    lost = [t.track(f) for _ in range(n_lost)]
+    assert not any(r.ok for r in lost) and all(r.box == (60, 40, 20, 20) for r in lost)
+    r = t.track(f)  # found again in the widened region, centred on the last box (70, 50)
+    cx = 70 - side / 2 + (3 + 0.5) / 4 * side
+    cy = 50 - side / 2 + (1 + 0.5) / 4 * side
+    w, h = 0.25 * side, 0.125 * side
+    assert r.ok
+    np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
+
+
+def test_lost_search_defaults_to_the_metadata(rng):
+    backend = ScriptedBackend([GONE])
+    assert Tracker(backend).lost_search == LostSearch(1.0, 1.0, 0)
+    backend.metadata = dataclasses.replace(backend.metadata, lost_search=LostSearch(1.25, 2.0, 3))
+    assert Tracker(backend).lost_search == LostSearch(1.25, 2.0, 3)
+    assert Tracker(backend, lost_search=LostSearch()).lost_search == LostSearch()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"growth": 0.5}, "growth"), ({"max_scale": float("inf")}, "max_scale"), ({"growth": True}, "growth"),
+    ({"delay": -1}, "delay"), ({"delay": 1.5}, "delay"),
+])
+def test_invalid_lost_search(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        LostSearch(**kwargs)
+
+
 def test_ntc_update_rule_band_and_interval(rng):
     f = frame(rng)
     # s_c seen on frames 1..9; the NTC runs every 2nd frame (2, 4, 6, 8) whatever it answered, so the
@@ -207,6 +251,8 @@ def test_template_updates_off_never_runs_the_ntc(rng):
         ({"update_band": (0.3,)}, "update_band"),
         ({"min_update_interval": 0}, "min_update_interval"),
         ({"lost_threshold": 1.5}, "lost_threshold"),
+        ({"lost_search": (1.5, 2.0)}, "lost_search"),
+        ({"lost_search": "wide"}, "lost_search"),
         ({"hanning": "yes"}, "hanning"),
         ({"clip_margin": -1}, "clip_margin"),
     ],

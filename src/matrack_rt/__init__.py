@@ -11,11 +11,11 @@ from .errors import (  # noqa: E402
     MATrackError, ModelFileError, ModelMismatchError, NotInitializedError, WeightsError,
 )
 
-from .session import ModelMetadata, OnnxModel, default_providers  # noqa: E402
+from .session import LostSearch, ModelMetadata, OnnxModel, default_providers  # noqa: E402
 from .tracker import Tracker, TrackResult, default_model_path  # noqa: E402
 
 __all__ = [
-    "__version__", "Tracker", "TrackResult", "OnnxModel", "ModelMetadata", "default_providers",
+    "__version__", "Tracker", "TrackResult", "OnnxModel", "ModelMetadata", "LostSearch", "default_providers",
     "default_model_path", "MATrackError", "InvalidFrameError", "FrameTypeError", "InvalidBoxError",
     "BoxTypeError", "NotInitializedError", "ModelFileError", "ModelMismatchError", "ConfigError",
     "DatasetError", "WeightsError",

@@ -45,6 +45,17 @@ def crop_info(box, factor: float, out_size: int, min_side: int = 0) -> CropInfo:
     return CropInfo(x + 0.5 * w - 0.5 * side, y + 0.5 * h - 0.5 * side, out_size / side, out_size)
 
 
+def lost_search_scale(lost_frames: int, growth: float, max_scale: float) -> float:
+    """Multiple of the search side after ``lost_frames`` consecutive lost frames: ``growth`` per
+    frame, at most ``max_scale`` (DaSiamRPN's local-to-global search: a lost target is looked for in
+    a region that widens each frame instead of only where it was last seen). 1 while tracking (and
+    for ``lost_frames`` <= 0, so a caller may subtract a delay)."""
+    if lost_frames <= 0 or growth <= 1 or max_scale <= 1:
+        return 1.0
+    n = min(lost_frames, math.ceil(math.log(max_scale) / math.log(growth)))  # bounded: no overflow on long losses
+    return min(growth**n, max_scale)
+
+
 def crop(frame: np.ndarray, info: CropInfo, border_value: int = 0) -> np.ndarray:
     """Crop + pad + resize in one ``cv2.warpAffine`` (pixel-centre convention of ``cv2.resize``).
 

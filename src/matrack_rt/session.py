@@ -7,6 +7,7 @@ instances (sessions are read-only; ``InferenceSession.run`` is thread-safe).
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,44 @@ from .graph_io import (
 )
 
 _SKIP_PROVIDERS = {"AzureExecutionProvider"}  # remote inference, never a local default
+
+
+@dataclass(frozen=True)
+class LostSearch:
+    """How the tracker looks for a lost target (``ok`` False): after ``delay`` lost frames the search
+    region grows by ``growth`` per frame, up to ``max_scale`` times its side (DaSiamRPN's
+    local-to-global search). The default searches only where the target was last seen."""
+
+    growth: float = 1.0
+    max_scale: float = 1.0
+    delay: int = 0
+
+    KEYS = ("lost_search_growth", "lost_search_max_scale", "lost_search_delay")
+
+    def __post_init__(self) -> None:
+        for name in ("growth", "max_scale"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 1:
+                raise ConfigError(f"LostSearch.{name} must be a finite number >= 1, got {v!r}")
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ConfigError(f"LostSearch.delay must be an int >= 0, got {self.delay!r}")
+
+    def to_props(self) -> dict[str, str]:
+        return {f"matrack_rt.{k}": repr(v) for k, v in zip(self.KEYS, (self.growth, self.max_scale, self.delay))}
+
+    @classmethod
+    def from_props(cls, props: dict[str, str]) -> LostSearch | None:
+        """The graphs' recommendation, or None when they have none (files exported before it)."""
+        keys = [f"matrack_rt.{k}" for k in cls.KEYS]
+        present = [k in props for k in keys]
+        if not any(present):
+            return None
+        if not all(present):
+            raise ValueError(f"{keys[present.index(False)]} is missing beside {keys[present.index(True)]}")
+        try:
+            return cls(float(props[keys[0]]), float(props[keys[1]]), int(props[keys[2]]))
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from exc
 
 
 @dataclass(frozen=True)
@@ -45,6 +84,7 @@ class ModelMetadata:
     lost_threshold: float | None
     props: dict
     search_min_side: int = 0  # optional key: files exported before it was added crop without a floor
+    lost_search: LostSearch | None = None  # optional: how a lost target is searched for
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str) -> ModelMetadata:
@@ -73,6 +113,7 @@ class ModelMetadata:
                 precision=get("precision"), exporter_version=get("exporter_version"),
                 lost_threshold=float(lost) if lost is not None else None, props=dict(props),
                 search_min_side=int(props.get("matrack_rt.search_min_side", "0")),
+                lost_search=LostSearch.from_props(props),
             )
         except ValueError as exc:
             raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc

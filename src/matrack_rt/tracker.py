@@ -26,8 +26,10 @@ from .errors import (
     BoxTypeError, ConfigError, FrameTypeError, InvalidBoxError, InvalidFrameError, ModelFileError,
     NotInitializedError,
 )
-from .geometry import clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, rect_from_box
-from .session import ModelMetadata, OnnxModel, encode_templates
+from .geometry import (
+    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, rect_from_box,
+)
+from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
 
 # The int8 variant (dynamic int8 MatMuls): its AUC is within about a point of the fp32 graph
 # (57.0 vs 56.6 on dev/ one pass, 53.3 vs 52.2 with 5 restarts, 48.1 vs 47.9 synthetic) and it is
@@ -98,6 +100,7 @@ class _State:
     frame_index: int
     last_check: int  # frame of the last NTC run (or of init)
     frame_shape: tuple[int, int]
+    lost_frames: int = 0  # consecutive frames with ok False: how far the search region has widened
 
 
 def as_bgr_frame(frame) -> np.ndarray:
@@ -168,6 +171,10 @@ class Tracker:
             runs): the "updates off" arm of an NTC ablation.
         lost_threshold: ``ok`` is False when the score is at or below this (default: the model's
             metadata, else 0.2). While lost, the box stays where it was.
+        lost_search: a :class:`LostSearch`: after ``delay`` lost frames the search region grows by
+            ``growth`` per lost frame up to ``max_scale`` times its side, so a target that moved on
+            is found again (DaSiamRPN's local-to-global search). Default: the model's metadata,
+            else ``LostSearch()`` = search only where the target was last seen.
         clip_margin: px of the box kept inside the frame when clipping (OSTrack: 10).
     """
 
@@ -175,7 +182,7 @@ class Tracker:
                  providers: list[str] | None = None, intra_op_threads: int | None = None, hanning: bool = True,
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
                  lost_threshold: float | None = None, clip_margin: float = 2.0,
-                 template_updates: bool = True) -> None:
+                 template_updates: bool = True, lost_search: LostSearch | None = None) -> None:
         if model is None:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
@@ -196,6 +203,10 @@ class Tracker:
             lost_threshold = meta.lost_threshold if meta.lost_threshold is not None else DEFAULT_LOST_THRESHOLD
         if not isinstance(lost_threshold, (int, float)) or not 0 <= lost_threshold < 1:
             raise ConfigError(f"lost_threshold must be in [0, 1), got {lost_threshold!r}")
+        if lost_search is None:
+            lost_search = meta.lost_search if meta.lost_search is not None else LostSearch()
+        if not isinstance(lost_search, LostSearch):
+            raise ConfigError(f"lost_search must be a LostSearch(growth, max_scale, delay), got {lost_search!r}")
         if not isinstance(template_updates, bool):
             raise ConfigError(f"template_updates must be True or False, got {template_updates!r}")
         if not isinstance(clip_margin, (int, float)) or clip_margin < 0:
@@ -204,6 +215,7 @@ class Tracker:
         self.min_update_interval = min_update_interval
         self.template_updates = template_updates
         self.lost_threshold = float(lost_threshold)
+        self.lost_search = lost_search
         self.clip_margin = float(clip_margin)
         self.window = hanning_window(meta.feat_size) if hanning else None
         self._meta = meta
@@ -234,11 +246,15 @@ class Tracker:
                 f"{img.shape[1]}x{img.shape[0]}; call init() again for a new resolution"
             )
         m = self._meta
-        info = crop_info(st.box, m.search_factor, m.search_size, m.search_min_side)
+        ls = self.lost_search
+        widen = lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
+        info = crop_info(st.box, m.search_factor * widen, m.search_size, round(m.search_min_side * widen))
         search = crop(img, info)[None]
         out = self.model.run_graph1(st.template_tokens, search)
         box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
         index = st.frame_index + 1
+        # the window stays on a widened region: measured on dev/ and a synthetic validation set,
+        # dropping it there let look-alikes far from the last box win more often
         ok = score > self.lost_threshold
         new_box = st.box
         if ok:
@@ -255,7 +271,8 @@ class Tracker:
             if low <= confidence <= high:
                 tokens, updated = candidate_tokens, True
             last_check = index
-        self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check)
+        self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check,
+                              lost_frames=0 if ok else st.lost_frames + 1)
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
         return self._last
 

@@ -193,3 +193,34 @@ def test_search_min_side_is_read_from_the_metadata_and_absent_means_off(edge_exp
     base = {p.key: p.value for p in onnx.load(str(g1), load_external_data=False).metadata_props}
     base.pop("matrack_rt.search_min_side")  # a file exported before the key existed
     assert ModelMetadata.from_props({**base, **props}, "test").search_min_side == expected
+
+
+@pytest.mark.parametrize("options, expected", [
+    (["--lost-threshold", "0.25", "--lost-search", "1.5,3,2"], (0.25, (1.5, 3.0, 2))),
+    ([], (None, None)),
+    (["--lost-search", "1.5,3"], "GROWTH,MAX_SCALE,DELAY"),
+    (["--lost-search", "0.5,3,0"], "growth must be"),
+    (["--lost-threshold", "1.5"], "lost-threshold"),
+])
+def test_export_command_stores_the_lost_target_handling(options, expected, tmp_path, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    from matrack_rt import OnnxModel
+    from matrack_rt.model import save_checkpoint
+
+    spec = importlib.util.spec_from_file_location("export_onnx", Path(__file__).parents[2] / "export" / "export_onnx.py")
+    export_onnx = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(export_onnx)
+    save_checkpoint(tmp_path / "micro.pt", build_model(MICRO, seed=5).eval())
+    argv = ["--checkpoint", str(tmp_path / "micro.pt"), "--out", str(tmp_path / "out"), *options]
+    if isinstance(expected, str):
+        with pytest.raises(SystemExit):
+            export_onnx.main(argv)
+        assert expected in capsys.readouterr().err
+        assert not (tmp_path / "out").exists()  # refused before anything was written
+        return
+    assert export_onnx.main(argv) == 0
+    meta = OnnxModel(tmp_path / "out" / "matrack_micro.onnx").metadata
+    search = meta.lost_search
+    assert (meta.lost_threshold, search and (search.growth, search.max_scale, search.delay)) == expected
