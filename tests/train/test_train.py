@@ -222,3 +222,30 @@ def test_training_search_crops_use_the_runtime_region_floor(min_side, region):
     # a 5 px target in a `region` px region: 5 / region of the crop, centred; the templates keep their rule
     np.testing.assert_allclose(s["box"].numpy(), [0.5, 0.5, 5 / region, 5 / region], atol=1e-6)
     assert s["template_static"].shape == (cfg.template_size, cfg.template_size, 3)
+
+
+@pytest.mark.parametrize("depth, error", [(1, None), (2, None), (0, "depth must be"), (3, "depth must be")])
+def test_compact_with_fewer_blocks_keeps_a_prefix_and_fine_tunes(tmp_path, depth, error):
+    from matrack_rt.model import MATrack
+    from matrack_rt.config import MATrackConfig
+    from matrack_rt.train.trainer import compact_checkpoint
+
+    train(tiny_config(tmp_path / "a", steps=4, ntc={"steps": 0}))  # depth 2
+    full = read_checkpoint(tmp_path / "a" / "final.pt")
+    if error:
+        with pytest.raises(ConfigError, match=error):
+            compact_checkpoint(tmp_path / "a" / "final.pt", tmp_path / "small.pt", depth=depth)
+        assert not (tmp_path / "small.pt").exists()
+        return
+    small = read_checkpoint(compact_checkpoint(tmp_path / "a" / "final.pt", tmp_path / "small.pt", depth=depth))
+    assert small["config"]["depth"] == depth
+    model = MATrack(MATrackConfig.from_dict(small["config"]))
+    model.load_state_dict(small["state_dict"])  # strict: exactly the keys of a depth-N model
+    blocks = {k.split(".")[1] for k in small["state_dict"] if k.startswith("blocks.")}
+    assert blocks == {str(i) for i in range(depth)}
+    for k, v in small["state_dict"].items():  # everything kept is the same tensor (fp16)
+        torch.testing.assert_close(v, full["state_dict"][k].to(v.dtype), rtol=0, atol=0)
+    over = {**TINY_MODEL, "depth": depth}
+    train(tiny_config(tmp_path / "b", steps=6, ntc={"steps": 0}, model_overrides=over,
+                      resume_from=str(tmp_path / "small.pt")))
+    assert [r["step"] for r in read_log(tmp_path / "b")] == [5, 6]

@@ -151,11 +151,24 @@ def _global_mean(value: torch.Tensor, world: int) -> float:
     return value.item()
 
 
-def compact_checkpoint(src: str | Path, dst: str | Path) -> Path:
+def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = None) -> Path:
     """A small resumable copy of a training checkpoint: fp16 weights, stage and step, no optimizer
-    state (AdamW's moments re-estimate within a few dozen steps). About a quarter of ``last.pt``."""
+    state (AdamW's moments re-estimate within a few dozen steps). About a quarter of ``last.pt``.
+
+    With ``depth`` (at most the checkpoint's), only the first ``depth`` O-ViT blocks are kept and the
+    configuration says so: a start for fine-tuning a shallower, faster model (resume it with
+    ``model_overrides = { depth = N }``). A prefix, because the blocks alternate their token grouping
+    (even / odd): every kept block keeps the grouping it was trained with."""
     ckpt = read_checkpoint(src)
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["state_dict"].items()}
+    config = dict(ckpt["config"])
+    keep = ckpt["state_dict"]
+    if depth is not None:
+        if isinstance(depth, bool) or not isinstance(depth, int) or not 1 <= depth <= config["depth"]:
+            raise ConfigError(f"depth must be an int in [1, {config['depth']}] (the checkpoint's {src}), got {depth!r}")
+        dropped = tuple(f"blocks.{i}." for i in range(depth, config["depth"]))
+        keep = {k: v for k, v in keep.items() if not k.startswith(dropped)}
+        config["depth"] = depth
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in keep.items()}
     stage, step = ckpt.get("stage", 1), ckpt.get("step", 0)
     if "stage" not in ckpt and "train_config" in ckpt:
         # A finished run (final.pt): resuming it means more stage-1 steps from where stage 1 ended
@@ -164,7 +177,7 @@ def compact_checkpoint(src: str | Path, dst: str | Path) -> Path:
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(dst.name + ".tmp")
-    torch.save({"config": ckpt["config"], "state_dict": state, "stage": stage, "step": step}, tmp)
+    torch.save({"config": config, "state_dict": state, "stage": stage, "step": step}, tmp)
     tmp.replace(dst)
     return dst
 
