@@ -24,8 +24,19 @@ thr=$(python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
 # the NTC band: the paper's (0.3, 0.8); [0.5, 1] replaced the template on nearly every check (step 4);
 # the search-region floor (48 px) comes with the checkpoint's configuration
+# the lost-target search (session 6): arms swept on validation data only, dev/ with 5 restarts, darkened
+# seed 0 and a synthetic validation set (seeds disjoint from the report set); the best mean whose
+# restarts figure is within 1 point of holding still was 1.5,3,3 for the shipped weights
+# (benchmarks/results/lost_search/shipped_weights.json, on the int8 graph; the sweeps below run the fp32 one)
+matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
+matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds mixed --first-seed 1000
+for set in "otb $dev --restarts 5" "uavdark135 data/dev_night" "synthetic data/synth_night_val"; do
+  set -- $set
+  python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --dataset $1 --root $2 "${@:3}" \
+    --lost-thresholds "$thr" --lost-searches 1:1:0,1.5:3:0,1.5:3:3,1.5:3:10 --json results/lost_search_$1.json
+done
 python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr" \
-  --update-band 0.3,0.8
+  --update-band 0.3,0.8 --lost-search 1.5,3,3
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
 python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
 python export/quantize.py models/matrack_edge.onnx --int8-hybrid --calib-dataset otb --calib-root ../shared/data/real/train
@@ -34,7 +45,6 @@ python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_re
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
 #    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set
 #    (evaluation seeds, never trained on); the previous model re-exported as in step 5
-matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
 for sd in 1 2; do matrack-rt darken data/dev_night_s$sd --dataset otb --root "$dev" --seed $sd; done
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
 python export/export_onnx.py --checkpoint checkpoints/edge_synth.pt --out runs/prev_model --name matrack_edge --lost-threshold 0.1
@@ -72,10 +82,10 @@ done
 #    (edge_patch, from scratch, commit 07808ca: its files are graph format 1, so its committed compact
 #    checkpoint was exported again with today's exporter in step 3, lost threshold 0.1 as it shipped);
 #    rows take turns over 10 rounds so that a drifting host slows all of them alike
+#    (session 5 also ran int8h, OpenVINO f32, OpenCV DNN and the configs table: fps_cpu_session5.json)
 python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
-  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8,int8h \
-  --backends openvino,openvino-bf16,opencv --profile --configs base,edge --frames 500 --rounds 10 \
-  --json benchmarks/results/fps_cpu_session5.json
+  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8 \
+  --backends openvino-bf16 --profile --frames 500 --rounds 10 --json benchmarks/results/fps_cpu_session6.json
 python benchmarks/soak.py --model models/matrack_edge.onnx --json benchmarks/results/soak_cpu.json
 # measured and not shipped: .int8s slower; .int8h no faster end to end and 1-7 AUC points below fp32
 rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx models/matrack_edge.int8h.onnx models/matrack_edge.int8h.ntc.onnx
