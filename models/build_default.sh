@@ -14,33 +14,40 @@ matrack-rt fetch-weights mobilenet_v2
 #    resumes (runs/edge_real/last.pt, or on a fresh machine the committed checkpoints/edge_real.pt;
 #    set resume_from = "" to train from ImageNet weights alone, as the first stage did)
 until [ -f runs/edge_real/final.pt ]; do python -m matrack_rt.train configs/edge_real.toml; done
+python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_real.pt
+# 1b. the shipped model has 3 O-ViT blocks (session 6): the first 3 of the depth-4 final, fine-tuned
+#     (configs/edge_d3.toml resumes from checkpoints/edge_d3.pt; on a fresh start from ImageNet weights,
+#     write it first with `python -m matrack_rt.train --compact runs/edge_real/final.pt
+#     checkpoints/edge_d3.pt --depth 3` and lower `steps` to that step + 1,500)
+until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d3.toml; done
+ck=runs/edge_d3/final.pt
 
 # 2. export; the lost threshold is chosen on dev/ (the validation set: never trained on), then the
 #    int8 variant and the compact resumable checkpoint
 mkdir -p results
-python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out runs/edge_real/onnx --name matrack_edge
-thr=$(python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --dataset otb --root "$dev" \
+python export/export_onnx.py --checkpoint $ck --out runs/edge_d3/onnx --name matrack_edge
+thr=$(python benchmarks/ntc_ablation.py runs/edge_d3/onnx/matrack_edge.onnx --dataset otb --root "$dev" \
       --lost-thresholds 0,0.1,0.2,0.3 --json results/ntc_sweep_dev.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
 # the NTC band: the paper's (0.3, 0.8); [0.5, 1] replaced the template on nearly every check (step 4);
 # the search-region floor (48 px) comes with the checkpoint's configuration
 # the lost-target search (session 6): arms swept on validation data only, dev/ with 5 restarts, darkened
 # seed 0 and a synthetic validation set (seeds disjoint from the report set); the best mean whose
-# restarts figure is within 1 point of holding still was 1.5,3,3 for the shipped weights
-# (benchmarks/results/lost_search/shipped_weights.json, on the int8 graph; the sweeps below run the fp32 one)
+# restarts figure is within 1 point of holding still was 1.5,3,10 for the shipped weights
+# (benchmarks/results/lost_search/depth3_stage2.json, on the int8 graph; the sweeps below run the fp32 one)
 matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
 matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds mixed --first-seed 1000
 for set in "otb $dev --restarts 5" "uavdark135 data/dev_night" "synthetic data/synth_night_val"; do
   set -- $set
-  python benchmarks/ntc_ablation.py runs/edge_real/onnx/matrack_edge.onnx --dataset $1 --root $2 "${@:3}" \
+  python benchmarks/ntc_ablation.py runs/edge_d3/onnx/matrack_edge.onnx --dataset $1 --root $2 "${@:3}" \
     --lost-thresholds "$thr" --lost-searches 1:1:0,1.5:3:0,1.5:3:3,1.5:3:10 --json results/lost_search_$1.json
 done
-python export/export_onnx.py --checkpoint runs/edge_real/final.pt --out models --name matrack_edge --lost-threshold "$thr" \
-  --update-band 0.3,0.8 --lost-search 1.5,3,3
+python export/export_onnx.py --checkpoint $ck --out models --name matrack_edge --lost-threshold "$thr" \
+  --update-band 0.3,0.8 --lost-search 1.5,3,10
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
 python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
 python export/quantize.py models/matrack_edge.onnx --int8-hybrid --calib-dataset otb --calib-root ../shared/data/real/train
-python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_real.pt
+python -m matrack_rt.train --compact $ck checkpoints/edge_d3.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
 #    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set

@@ -32,7 +32,7 @@ from .geometry import (
 from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
 
 # The int8 variant (dynamic int8 MatMuls): its AUC is within about a point of the fp32 graph
-# (57.0 vs 56.6 on dev/ one pass, 53.3 vs 52.2 with 5 restarts, 48.1 vs 47.9 synthetic) and it is
+# (58.3 vs 58.8 on dev/ one pass, 50.2 vs 50.7 with 5 restarts, 52.9 vs 51.8 synthetic) and it is
 # the fastest variant (models/MODEL_CARD.md).
 DEFAULT_MODEL_FILE = "matrack_edge.int8.onnx"
 DEFAULT_LOST_THRESHOLD = 0.2
