@@ -88,10 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     searches = []
     for item in (args.lost_searches.split(",") if args.lost_searches else []):
         try:
-            growth, max_scale, delay = item.split(":")
-            searches.append(LostSearch(float(growth), float(max_scale), int(delay)))
-        except (ValueError, ConfigError) as exc:
-            ap.error(f"--lost-searches: {item!r} is not growth:max_scale:delay ({exc})")
+            searches.append(LostSearch.parse(item, ":"))
+        except ConfigError as exc:
+            ap.error(f"--lost-searches: {exc}")
     if args.restarts < 1:
         ap.error(f"--restarts must be >= 1, got {args.restarts}")
 

@@ -21,8 +21,10 @@ import onnx
 
 def main(argv: list[str] | None = None) -> int:
     from matrack_rt.config import CONFIGS
+    from matrack_rt.errors import ConfigError
     from matrack_rt.model import build_model, load_checkpoint, save_checkpoint
     from matrack_rt.model.export import DEFAULT_OPSET, export_graphs, set_metadata
+    from matrack_rt.session import LostSearch
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", choices=sorted(CONFIGS), help="named configuration (checked against the checkpoint)")
@@ -51,8 +53,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.update_band:
         import dataclasses
 
-        from matrack_rt.errors import ConfigError
-
         try:
             low, high = (float(v) for v in args.update_band.split(","))
             model.config = dataclasses.replace(model.config, update_low=low, update_high=high)
@@ -64,14 +64,10 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--lost-threshold must be in [0, 1), got {args.lost_threshold}")
         extra["matrack_rt.lost_threshold"] = repr(float(args.lost_threshold))
     if args.lost_search:
-        from matrack_rt.errors import ConfigError
-        from matrack_rt.session import LostSearch
-
         try:
-            growth, max_scale, delay = args.lost_search.split(",")
-            extra.update(LostSearch(float(growth), float(max_scale), int(delay)).to_props())
-        except (ValueError, ConfigError) as exc:
-            ap.error(f"--lost-search {args.lost_search!r}: expected GROWTH,MAX_SCALE,DELAY ({exc})")
+            extra.update(LostSearch.parse(args.lost_search).to_props())
+        except ConfigError as exc:
+            ap.error(f"--lost-search: {exc}")
     stem = args.name or f"matrack_{model.config.name}"
     g1, g2 = export_graphs(model, args.out / f"{stem}.onnx", opset=args.opset)
     if extra:

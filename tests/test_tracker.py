@@ -193,6 +193,22 @@ def test_invalid_lost_search(kwargs, message):
         LostSearch(**kwargs)
 
 
+@pytest.mark.parametrize("text, sep, expected", [
+    ("1.5,3,3", ",", LostSearch(1.5, 3.0, 3)),
+    ("1:1:0", ":", LostSearch()),
+    ("1.5,3", ",", "GROWTH,MAX_SCALE,DELAY"),
+    ("1.5:3:3", ",", "GROWTH,MAX_SCALE,DELAY"),  # the wrong separator
+    ("1.5,3,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),  # delay is a frame count
+    ("0.5,3,0", ",", "growth must be"),
+])
+def test_lost_search_parse(text, sep, expected):
+    if isinstance(expected, str):
+        with pytest.raises(ConfigError, match=expected):
+            LostSearch.parse(text, sep)
+    else:
+        assert LostSearch.parse(text, sep) == expected
+
+
 def test_ntc_update_rule_band_and_interval(rng):
     f = frame(rng)
     # s_c seen on frames 1..9; the NTC runs every 2nd frame (2, 4, 6, 8) whatever it answered, so the

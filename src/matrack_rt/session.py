@@ -46,6 +46,16 @@ class LostSearch:
         if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
             raise ConfigError(f"LostSearch.delay must be an int >= 0, got {self.delay!r}")
 
+    @classmethod
+    def parse(cls, text: str, sep: str = ",") -> LostSearch:
+        """``"GROWTH<sep>MAX_SCALE<sep>DELAY"`` (command lines: ``1.5,3,3``; in a list, ``1.5:3:3``)."""
+        try:
+            growth, max_scale, delay = text.split(sep)
+            values = float(growth), float(max_scale), int(delay)
+        except ValueError as exc:
+            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY (e.g. 1.5{sep}3{sep}3), got {text!r}") from exc
+        return cls(*values)  # range checks in __post_init__
+
     def to_props(self) -> dict[str, str]:
         return {f"matrack_rt.{k}": repr(v) for k, v in zip(self.KEYS, (self.growth, self.max_scale, self.delay))}
 

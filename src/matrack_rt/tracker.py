@@ -251,10 +251,10 @@ class Tracker:
         info = crop_info(st.box, m.search_factor * widen, m.search_size, round(m.search_min_side * widen))
         search = crop(img, info)[None]
         out = self.model.run_graph1(st.template_tokens, search)
-        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
-        index = st.frame_index + 1
         # the window stays on a widened region: measured on dev/ and a synthetic validation set,
         # dropping it there let look-alikes far from the last box win more often
+        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
+        index = st.frame_index + 1
         ok = score > self.lost_threshold
         new_box = st.box
         if ok:

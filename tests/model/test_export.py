@@ -200,6 +200,7 @@ def test_search_min_side_is_read_from_the_metadata_and_absent_means_off(edge_exp
     ([], (None, None)),
     (["--lost-search", "1.5,3"], "GROWTH,MAX_SCALE,DELAY"),
     (["--lost-search", "0.5,3,0"], "growth must be"),
+    (["--lost-search", "1.5,3,x"], "GROWTH,MAX_SCALE,DELAY"),
     (["--lost-threshold", "1.5"], "lost-threshold"),
 ])
 def test_export_command_stores_the_lost_target_handling(options, expected, tmp_path, capsys):
