@@ -1,12 +1,13 @@
 #!/usr/bin/env python
 """Precision variants of an exported model pair (DESIGN.md section 5).
 
-    python export/quantize.py MODEL.onnx [--int8-dynamic] [--int8-hybrid] [--int8-static] [--fp16] [--calib-frames N]
-                              [--calib-dataset otb --calib-root DIR] [--static-ops MatMul,Conv]
+    python export/quantize.py MODEL.onnx [--int8-dynamic [--static-convs head]] [--int8-hybrid] [--int8-static] [--fp16]
+                              [--calib-frames N] [--calib-dataset otb --calib-root DIR] [--static-ops MatMul,Conv]
 
 Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and the same model id:
-- ``<stem>.int8.onnx``: dynamic int8, MatMul only, QInt8 weights, after ``quant_pre_process``
-  (quantizing the conv head or using QUInt8 measured slower here);
+- ``<stem>.int8.onnx``: dynamic int8 MatMuls, QInt8 weights, after ``quant_pre_process`` (QUInt8
+  measured slower here); with ``--static-convs head`` the head's convolutions also run static int8
+  (QLinearConv, calibrated as for ``.int8s``; a dynamic ConvInteger head measured slower);
 - ``<stem>.int8h.onnx``: hybrid int8: the MatMuls dynamic as in ``.int8``, and the stem's
   convolutions (``/patch_embed/``) static int8 (QLinearConv: uint8 activations, per-channel int8
   weights), their activation ranges calibrated as for ``.int8s``; the head's convolutions stay fp32;
@@ -112,40 +113,64 @@ def _calibration_reader(feeds: list[dict[str, np.ndarray]]):
     return Reader()
 
 
-def int8_dynamic(model: Path, per_channel: bool = False) -> Path:
-    """MatMul weights to int8 (one scale per tensor, or per output column with ``per_channel``),
-    activations quantized on the fly; convolutions stay fp32."""
+# Convolutions a mixed variant may run in static int8, by the module they sit in.
+CONV_SCOPES = {"stem": "/patch_embed/", "head": "/head/"}
+
+
+def _static_convs(pre: Path, out: Path, scopes: tuple[str, ...], reader) -> None:
+    """Quantize the convolutions under ``scopes`` to QLinearConv (uint8 activations calibrated by
+    ``reader``, per-channel int8 weights); everything else stays as it is."""
+    from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
+
+    unknown = [s for s in scopes if s not in CONV_SCOPES]
+    if unknown:
+        raise SystemExit(f"unknown convolution scope(s) {unknown}; expected some of {sorted(CONV_SCOPES)}")
+    nodes = onnx.load(str(pre)).graph.node
+    names = [n.name for n in nodes if n.op_type == "Conv" and any(CONV_SCOPES[s] in n.name for s in scopes)]
+    if not names:
+        raise SystemExit(f"{pre}: no convolutions under {[CONV_SCOPES[s] for s in scopes]} to quantize")
+    quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
+                    nodes_to_quantize=names, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    per_channel=True)
+
+
+def _int8_matmuls(model: Path, out: Path, per_channel: bool, static_convs: tuple[str, ...], calib_frames: int,
+                  dataset: str | None, root: str | None) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    out = model.with_name(model.stem + ".int8.onnx")
-    with tempfile.TemporaryDirectory() as tmp:
-        pre = Path(tmp) / "pre.onnx"
-        quant_pre_process(str(model), str(pre))
-        quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
-                         per_channel=per_channel)
-    return _finish(_meta(model), out, _ntc(model), "int8-dynamic-per-channel" if per_channel else "int8-dynamic")
-
-
-def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root: str | None = None) -> Path:
-    """``.int8`` plus the stem's convolutions in static int8. Why: with the MatMuls in int8 the fp32
-    MobileNetV2 stem is a quarter of graph 1's time; onnxruntime's QLinearConv runs it in integer
-    arithmetic, while a dynamic scheme cannot (ConvInteger re-quantizes every activation)."""
-    from onnxruntime.quantization import QuantFormat, QuantType, quantize_dynamic, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    reader = _calibration_reader(calibration_crops(model, calib_frames, dataset=dataset, root=root))
-    out = model.with_name(model.stem + ".int8h.onnx")
     with tempfile.TemporaryDirectory() as tmp:
         pre, convs = Path(tmp) / "pre.onnx", Path(tmp) / "convs.onnx"
         quant_pre_process(str(model), str(pre))
-        stem = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv" and "/patch_embed/" in n.name]
-        if not stem:
-            raise SystemExit(f"{model}: no stem convolutions (/patch_embed/ Conv nodes) to quantize")
-        quantize_static(str(pre), str(convs), reader, quant_format=QuantFormat.QOperator, op_types_to_quantize=["Conv"],
-                        nodes_to_quantize=stem, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        per_channel=True)
-        quantize_dynamic(str(convs), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8)
+        if static_convs:
+            reader = _calibration_reader(calibration_crops(model, calib_frames, dataset=dataset, root=root))
+            _static_convs(pre, convs, static_convs, reader)
+            pre = convs
+        quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
+                         per_channel=per_channel)
+
+
+def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str, ...] = (), calib_frames: int = 200,
+                 dataset: str | None = None, root: str | None = None) -> Path:
+    """``.int8``: MatMul weights to int8 (one scale per tensor, or per output column with
+    ``per_channel``), activations quantized on the fly. Convolutions stay fp32, except those under
+    ``static_convs`` (``CONV_SCOPES``), which run static int8 with activation ranges calibrated on
+    real crops (``calibration_crops``). Why the head: once the MatMuls are int8, its first 3x3 conv
+    (192 -> 288 channels) is graph 1's largest node, and QLinearConv runs it in integer arithmetic
+    where a dynamic scheme cannot (ConvInteger re-quantizes every activation; measured slower)."""
+    out = model.with_name(model.stem + ".int8.onnx")
+    _int8_matmuls(model, out, per_channel, static_convs, calib_frames, dataset, root)
+    precision = "int8-dynamic-per-channel" if per_channel else "int8-dynamic"
+    if static_convs:
+        precision += "+static-" + "-".join(static_convs)
+    return _finish(_meta(model), out, _ntc(model), precision)
+
+
+def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root: str | None = None) -> Path:
+    """``.int8h``: the MatMuls dynamic as in ``.int8``, and the stem's convolutions static int8.
+    Measured in session 5: no faster end to end and 1-7 AUC points below fp32; kept to compare."""
+    out = model.with_name(model.stem + ".int8h.onnx")
+    _int8_matmuls(model, out, False, ("stem",), calib_frames, dataset, root)
     return _finish(_meta(model), out, _ntc(model), "int8-hybrid")
 
 
@@ -184,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("model", type=Path, help="graph 1 (fp32) of an exported pair")
     ap.add_argument("--int8-dynamic", action="store_true")
     ap.add_argument("--per-channel", action="store_true", help="int8 dynamic: one weight scale per output column")
+    ap.add_argument("--static-convs", default="", help="int8 dynamic: also run these convolutions in static int8 "
+                    f"(comma-separated, of {','.join(CONV_SCOPES)}; calibrated as --int8-static)")
     ap.add_argument("--int8-hybrid", action="store_true", help="int8 MatMuls (dynamic) and stem convolutions (static)")
     ap.add_argument("--int8-static", action="store_true")
     ap.add_argument("--fp16", action="store_true")
@@ -192,8 +219,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calib-root", help="root of --calib-dataset (e.g. ../shared/data/real/train)")
     ap.add_argument("--static-ops", default="MatMul,Conv", help="op types static int8 quantizes")
     args = ap.parse_args(argv)
+    static_convs = tuple(s for s in args.static_convs.split(",") if s)
+    unknown = [s for s in static_convs if s not in CONV_SCOPES]
+    if unknown:  # refused before any file is written
+        ap.error(f"--static-convs: unknown scope(s) {unknown}; expected some of {sorted(CONV_SCOPES)}")
     variants = {
-        "int8_dynamic": lambda: int8_dynamic(args.model, args.per_channel),
+        "int8_dynamic": lambda: int8_dynamic(args.model, args.per_channel, static_convs, args.calib_frames,
+                                             args.calib_dataset, args.calib_root),
         "int8_hybrid": lambda: int8_hybrid(args.model, args.calib_frames, args.calib_dataset, args.calib_root),
         "int8_static": lambda: int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")),
                                            args.calib_dataset, args.calib_root),

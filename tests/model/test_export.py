@@ -147,6 +147,7 @@ def _quantize_module():
 @pytest.mark.parametrize("variant, precision, suffix, int8_ops, tol", [
     ("dynamic", "int8-dynamic", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
     ("per_channel", "int8-dynamic-per-channel", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
+    ("head", "int8-dynamic+static-head", "int8", {"QLinearConv"}, 0.1),
     ("hybrid", "int8-hybrid", "int8h", {"QLinearConv"}, 0.1),
     ("static", "int8-static-qdq", "int8s", {"QuantizeLinear"}, 0.1),
 ])
@@ -161,6 +162,7 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
     shutil.copyfile(g1.with_name("edge.ntc.onnx"), tmp_path / "edge.ntc.onnx")
     q = _quantize_module()
     out = {"dynamic": lambda: q.int8_dynamic(src), "per_channel": lambda: q.int8_dynamic(src, True),
+           "head": lambda: q.int8_dynamic(src, static_convs=("head",), calib_frames=8),
            "hybrid": lambda: q.int8_hybrid(src, calib_frames=8), "static": lambda: q.int8_static(src, 8)}[variant]()
     assert out.name == f"edge.{suffix}.onnx" and out.with_name(f"edge.{suffix}.ntc.onnx").is_file()
     nodes = onnx.load(str(out)).graph.node
@@ -168,6 +170,10 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
     if variant == "hybrid":  # the stem's convolutions in int8, the head's in fp32, the MatMuls dynamic
         assert all("/head/" in n.name for n in nodes if n.op_type == "Conv")
         assert any(n.op_type == "QLinearConv" and "/patch_embed/" in n.name for n in nodes)
+        assert {n.op_type for n in nodes} & {"DynamicQuantizeMatMul", "MatMulInteger"}
+    if variant == "head":  # the reverse: every head conv in int8, the stem's in fp32
+        assert all("/patch_embed/" in n.name for n in nodes if n.op_type == "Conv")
+        assert sum(n.op_type == "QLinearConv" and "/head/" in n.name for n in nodes) == 5
         assert {n.op_type for n in nodes} & {"DynamicQuantizeMatMul", "MatMulInteger"}
     fp32, int8 = OnnxModel(src), OnnxModel(out)
     props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
@@ -183,6 +189,18 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
     for k in ("score_map", "size_map", "offset_map"):
         assert np.abs(a[k] - b[k]).max() < tol, k
         assert not np.array_equal(a[k], b[k])  # it did quantize something
+
+
+@pytest.mark.parametrize("scopes", ["neck", "head,neck", "stem,,tail"])
+def test_quantize_refuses_an_unknown_conv_scope_before_writing(tmp_path, edge_export, scopes):
+    import shutil
+
+    _, g1 = edge_export
+    src = tmp_path / "edge.onnx"
+    shutil.copyfile(g1, src)
+    with pytest.raises(SystemExit):
+        _quantize_module().main([str(src), "--int8-dynamic", "--static-convs", scopes])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["edge.onnx"]
 
 
 @pytest.mark.parametrize("props, expected", [({}, 0), ({"matrack_rt.search_min_side": "64"}, 64)])

@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 from matrack_rt.config import CONFIGS  # noqa: E402
 from matrack_rt.errors import ConfigError, WeightsError  # noqa: E402
 from matrack_rt.model import build_model  # noqa: E402
-from matrack_rt.model.stem import MobileNetV2Stem, OverlappedPatchEmbed  # noqa: E402
+from matrack_rt.model.stem import MobileNetV2Stem, OverlappedPatchEmbed, overlapped_conv_tokens  # noqa: E402
 from matrack_rt.weights import PretrainedWeights, sha256_of  # noqa: E402
 
 
@@ -18,6 +18,24 @@ def test_stem_grid_matches_the_patch_conv(size, ordinary, overlapped):
     for stem in (MobileNetV2Stem(24), OverlappedPatchEmbed(24)):
         x, xo = stem.eval()(img)
         assert x.shape == (2, ordinary, 24) and xo.shape == (2, overlapped, 24)
+
+
+@pytest.mark.parametrize("c_in, kernel, stride, size", [(32, 2, 1, 16), (32, 2, 1, 8), (3, 16, 8, 128), (3, 16, 8, 64)])
+def test_strided_token_convs_equal_the_full_grid_split(c_in, kernel, stride, size):
+    """Two stride-2s convs give exactly the even and odd cells of the full stride-s grid."""
+    conv = torch.nn.Conv2d(c_in, 24, kernel, stride)
+    x = torch.randn(2, c_in, size, size)
+    full = conv(x)
+    ordinary, overlapped = overlapped_conv_tokens(x, conv)
+    torch.testing.assert_close(ordinary, full[:, :, 0::2, 0::2].flatten(2).transpose(1, 2), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(overlapped, full[:, :, 1::2, 1::2].flatten(2).transpose(1, 2), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("conv", [torch.nn.Conv2d(3, 8, 2, 1, padding=1), torch.nn.Conv2d(4, 8, 2, 1, groups=2),
+                                  torch.nn.Conv2d(3, 8, 2, (1, 2))])
+def test_strided_token_convs_refuse_convs_they_would_get_wrong(conv):
+    with pytest.raises(ValueError, match="unpadded"):
+        overlapped_conv_tokens(torch.randn(1, conv.in_channels, 16, 16), conv)
 
 
 def test_edge_uses_the_pretrained_stem_and_keeps_the_token_layout():

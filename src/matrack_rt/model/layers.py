@@ -178,16 +178,18 @@ class GroupedGatedAttention(nn.Module):
         local = self.aktg.local(_split_heads(x, self.heads))
         glob = torch.cat([g.mean(dim=2, keepdim=True).expand_as(g) for g in local.split(sizes, dim=2)], dim=2)
         gate = self.aktg(local, glob)  # B, h, N: each key's keep weight, AKTG means taken per group
+        # (A * M + A) V with M on the key axis is A ((1 + M) * V): scaling the value rows once
+        # (N x d) instead of each group's N x N map gives the same product in fewer, smaller ops.
+        v = v * (1.0 + gate).unsqueeze(-1)
         outs = []
-        for i, (qg, kg, vg, mg) in enumerate(zip(q.split(sizes, dim=2), k.split(sizes, dim=2),
-                                                 v.split(sizes, dim=2), gate.split(sizes, dim=2))):
+        for i, (qg, kg, vg) in enumerate(zip(q.split(sizes, dim=2), k.split(sizes, dim=2), v.split(sizes, dim=2))):
             if rows is not None:
                 if rows[i] is None:
                     continue
                 offset = 0 if i == 0 else split
                 qg = qg[:, :, rows[i][0] - offset:rows[i][1] - offset]
             attn = torch.softmax((qg @ kg.transpose(-2, -1)) * self.scale, dim=-1)
-            outs.append((attn * mg.unsqueeze(2) + attn) @ vg)
+            outs.append(attn @ vg)
         return self.proj(_merge_heads(torch.cat(outs, dim=2)))
 
 

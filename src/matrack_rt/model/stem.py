@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..errors import WeightsError
@@ -60,11 +61,20 @@ def mobilenet_v2_stride8() -> nn.Sequential:
     return nn.Sequential(*blocks)
 
 
-def split_overlapped(f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, C, G, G) conv grid -> ordinary (even cells) and overlapped (odd cells) tokens (B, N, C)."""
-    ordinary = f[:, :, 0::2, 0::2].flatten(2).transpose(1, 2)
-    overlapped = f[:, :, 1::2, 1::2].flatten(2).transpose(1, 2)
-    return ordinary, overlapped
+def overlapped_conv_tokens(x: torch.Tensor, conv: nn.Conv2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ordinary (even cells) and overlapped (odd cells) tokens (B, N, C) of ``conv(x)``'s grid,
+    without computing the cells neither uses.
+
+    The even cells of an unpadded conv with stride s are the same conv at stride 2s; the odd cells
+    are that conv on ``x`` shifted by s pixels. Two strided convs compute the kept half of the grid
+    (about half of the proj conv's multiply-adds) and replace the four strided Slices of the export.
+    """
+    s = conv.stride[0]
+    if conv.padding != (0, 0) or conv.stride != (s, s) or conv.dilation != (1, 1) or conv.groups != 1:
+        raise ValueError("overlapped_conv_tokens needs an unpadded, undilated, ungrouped square-stride conv")
+    ordinary = F.conv2d(x, conv.weight, conv.bias, stride=2 * s)
+    overlapped = F.conv2d(x[:, :, s:, s:], conv.weight, conv.bias, stride=2 * s)
+    return ordinary.flatten(2).transpose(1, 2), overlapped.flatten(2).transpose(1, 2)
 
 
 class OverlappedPatchEmbed(nn.Module):
@@ -75,7 +85,7 @@ class OverlappedPatchEmbed(nn.Module):
         self.proj = nn.Conv2d(3, dim, patch, stride)
 
     def forward(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return split_overlapped(self.proj(img))
+        return overlapped_conv_tokens(img, self.proj)
 
 
 class MobileNetV2Stem(nn.Module):
@@ -104,7 +114,7 @@ class MobileNetV2Stem(nn.Module):
         return self
 
     def forward(self, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return split_overlapped(self.proj(self.body(img)))
+        return overlapped_conv_tokens(self.body(img), self.proj)
 
     def load_imagenet(self, path: str | Path) -> int:
         """Load torchvision MobileNetV2 ImageNet weights (sha256-checked) into the body.
