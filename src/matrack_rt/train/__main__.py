@@ -2,12 +2,23 @@
 
 ``python -m matrack_rt.train --compact SRC DST`` writes a small resumable copy of a checkpoint
 (fp16 weights, stage and step), for ``resume_from`` in a later run; ``--depth N`` keeps only the first
-N O-ViT blocks (a start for fine-tuning a shallower model).
+N O-ViT blocks (a start for fine-tuning a shallower model); ``--mlp-hidden N`` and ``--head-channels
+A,B,C,D`` prune the MLPs and the head to those widths (a start for fine-tuning a narrower one).
 """
 
 import argparse
 
 from .trainer import TrainConfig, compact_checkpoint, train
+
+
+def _channels(text: str) -> tuple[int, ...]:
+    try:
+        channels = tuple(int(c) for c in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected four comma-separated ints, e.g. 48,32,16,8, got {text!r}") from None
+    if len(channels) != 4:
+        raise argparse.ArgumentTypeError(f"expected four comma-separated ints, e.g. 48,32,16,8, got {text!r}")
+    return channels
 
 
 def main(argv=None) -> None:
@@ -16,11 +27,14 @@ def main(argv=None) -> None:
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (resumable)")
     ap.add_argument("--compact", nargs=2, metavar=("SRC", "DST"), help="write a compact resumable checkpoint")
     ap.add_argument("--depth", type=int, help="with --compact: keep only the first N O-ViT blocks")
+    ap.add_argument("--mlp-hidden", type=int, help="with --compact: narrow every block's MLP to N hidden units")
+    ap.add_argument("--head-channels", type=_channels, help="with --compact: narrow the head's branches to A,B,C,D")
     args = ap.parse_args(argv)
-    if args.depth is not None and not args.compact:
-        ap.error("--depth goes with --compact SRC DST")
+    shaping = {"depth": args.depth, "mlp_hidden": args.mlp_hidden, "head_channels": args.head_channels}
+    if any(v is not None for v in shaping.values()) and not args.compact:
+        ap.error("--depth, --mlp-hidden and --head-channels go with --compact SRC DST")
     if args.compact:
-        print(compact_checkpoint(*args.compact, depth=args.depth))
+        print(compact_checkpoint(*args.compact, **shaping))
     elif args.config:
         print(train(TrainConfig.load(args.config), max_steps=args.max_steps))
     else:

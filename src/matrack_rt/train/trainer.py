@@ -22,11 +22,12 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from ..config import get_config
+from ..config import MATrackConfig, get_config
 from ..errors import ConfigError
 from ..model import MATrack, load_pretrained_vit, read_checkpoint, save_checkpoint
 from ..model.matrack import ConfidenceView, PredictView
 from .data import JitterConfig, PairDataset, ShardedSampler
+from .prune import prune_head, prune_mlp, pruned_config
 from .losses import (
     box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, score_ce, siou_loss,
 )
@@ -151,14 +152,20 @@ def _global_mean(value: torch.Tensor, world: int) -> float:
     return value.item()
 
 
-def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = None) -> Path:
+def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = None, mlp_hidden: int | None = None,
+                       head_channels: tuple[int, int, int, int] | None = None) -> Path:
     """A small resumable copy of a training checkpoint: fp16 weights, stage and step, no optimizer
     state (AdamW's moments re-estimate within a few dozen steps). About a quarter of ``last.pt``.
 
     With ``depth`` (at most the checkpoint's), only the first ``depth`` O-ViT blocks are kept and the
     configuration says so: a start for fine-tuning a shallower, faster model (resume it with
     ``model_overrides = { depth = N }``). A prefix, because the blocks alternate their token grouping
-    (even / odd): every kept block keeps the grouping it was trained with."""
+    (even / odd): every kept block keeps the grouping it was trained with.
+
+    ``mlp_hidden`` / ``head_channels`` narrow every block's MLP and the head's branches, keeping the
+    units with the largest weights (``prune``): a start for fine-tuning a faster model. The result
+    is checked by loading it strictly into the model its configuration describes; nothing is
+    written when that fails."""
     ckpt = read_checkpoint(src)
     config = dict(ckpt["config"])
     keep = ckpt["state_dict"]
@@ -168,6 +175,16 @@ def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = Non
         dropped = tuple(f"blocks.{i}." for i in range(depth, config["depth"]))
         keep = {k: v for k, v in keep.items() if not k.startswith(dropped)}
         config["depth"] = depth
+    if mlp_hidden is not None or head_channels is not None:
+        config = pruned_config(config, mlp_hidden, head_channels)
+        if mlp_hidden is not None:
+            keep = prune_mlp(keep, config["depth"], mlp_hidden)
+        if head_channels is not None:
+            keep = prune_head(keep, tuple(head_channels))
+    try:
+        MATrack(MATrackConfig.from_dict(config)).load_state_dict(keep, strict=True)
+    except (RuntimeError, ValueError) as exc:
+        raise ConfigError(f"{src}: the compacted weights do not fit their configuration: {exc}") from exc
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in keep.items()}
     stage, step = ckpt.get("stage", 1), ckpt.get("step", 0)
     if "stage" not in ckpt and "train_config" in ckpt:
