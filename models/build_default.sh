@@ -47,6 +47,11 @@ python export/export_onnx.py --checkpoint $ck --out models --name matrack_edge -
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic
 python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
 python export/quantize.py models/matrack_edge.onnx --int8-hybrid --calib-dataset otb --calib-root ../shared/data/real/train
+# the int8 recipe with the head's convolutions in static int8 (session 7: faster graph 1, but 2.5 AUC points
+# below fp32 on dev/, so not the shipped .int8), written to models/head/ for the comparison of step 5
+mkdir -p models/head && cp models/matrack_edge.onnx models/matrack_edge.ntc.onnx models/head/
+python export/quantize.py models/head/matrack_edge.onnx --int8-dynamic --static-convs head \
+  --calib-dataset otb --calib-root ../shared/data/real/train
 python -m matrack_rt.train --compact $ck checkpoints/edge_d3.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
@@ -92,7 +97,9 @@ done
 #    (session 5 also ran int8h, OpenVINO f32, OpenCV DNN and the configs table: fps_cpu_session5.json)
 python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
   --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8 \
-  --backends openvino-bf16 --profile --frames 500 --rounds 10 --json benchmarks/results/fps_cpu_session6.json
+  --backends openvino-bf16 --profile --frames 500 --rounds 10 --json benchmarks/results/fps_cpu_session7.json \
+  --raw-graphs "session7-int8-static-head=models/head/matrack_edge.int8.onnx"
 python benchmarks/soak.py --model models/matrack_edge.onnx --json benchmarks/results/soak_cpu.json
 # measured and not shipped: .int8s slower; .int8h no faster end to end and 1-7 AUC points below fp32
 rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx models/matrack_edge.int8h.onnx models/matrack_edge.int8h.ntc.onnx
+rm -rf models/head
