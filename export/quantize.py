@@ -122,9 +122,6 @@ def _static_convs(pre: Path, out: Path, scopes: tuple[str, ...], reader) -> None
     ``reader``, per-channel int8 weights); everything else stays as it is."""
     from onnxruntime.quantization import QuantFormat, QuantType, quantize_static
 
-    unknown = [s for s in scopes if s not in CONV_SCOPES]
-    if unknown:
-        raise SystemExit(f"unknown convolution scope(s) {unknown}; expected some of {sorted(CONV_SCOPES)}")
     nodes = onnx.load(str(pre)).graph.node
     names = [n.name for n in nodes if n.op_type == "Conv" and any(CONV_SCOPES[s] in n.name for s in scopes)]
     if not names:
@@ -139,6 +136,9 @@ def _int8_matmuls(model: Path, out: Path, per_channel: bool, static_convs: tuple
     from onnxruntime.quantization import QuantType, quantize_dynamic
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    unknown = [s for s in static_convs if s not in CONV_SCOPES]
+    if unknown:  # before the (slow) calibration and before any file is written
+        raise SystemExit(f"unknown convolution scope(s) {unknown}; expected some of {sorted(CONV_SCOPES)}")
     with tempfile.TemporaryDirectory() as tmp:
         pre, convs = Path(tmp) / "pre.onnx", Path(tmp) / "convs.onnx"
         quant_pre_process(str(model), str(pre))
@@ -157,7 +157,9 @@ def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str
     ``static_convs`` (``CONV_SCOPES``), which run static int8 with activation ranges calibrated on
     real crops (``calibration_crops``). Why the head: once the MatMuls are int8, its first 3x3 conv
     (192 -> 288 channels) is graph 1's largest node, and QLinearConv runs it in integer arithmetic
-    where a dynamic scheme cannot (ConvInteger re-quantizes every activation; measured slower)."""
+    where a dynamic scheme cannot (ConvInteger re-quantizes every activation; measured slower).
+    Measured in session 7: graph 1 12-14% faster, but 2.5 AUC points below fp32 on dev/, so the
+    shipped ``.int8`` is the plain dynamic recipe."""
     out = model.with_name(model.stem + ".int8.onnx")
     _int8_matmuls(model, out, per_channel, static_convs, calib_frames, dataset, root)
     precision = "int8-dynamic-per-channel" if per_channel else "int8-dynamic"
