@@ -150,3 +150,37 @@ def test_prepare_failure_leaves_no_output(tmp_path):
     assert not (tmp_path / "extra").exists() and not list(tmp_path.glob("extra.part-*"))
     with pytest.raises(DatasetError, match=r"no tuxpaint-stamps-default_\*\.deb in .*nothing"):
         prepare_extra_data(tmp_path / "extra2", debs=tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("earlier_moves", [0, 2])
+@pytest.mark.parametrize("near", [(1.0, 1.5), (2.0, 2.5)])
+def test_look_alike_lands_beside_the_target(earlier_moves, near):
+    from matrack_rt.synth import TRAIN_SEEDS, Scene, SceneConfig
+    from matrack_rt.train.sources import place_look_alike_beside
+
+    rng = np.random.default_rng(earlier_moves)
+    scene = Scene(TRAIN_SEEDS.start + 7, SceneConfig(max_distractors=0), "train")
+    template = scene.target
+    for _ in range(earlier_moves):
+        place_look_alike_beside(scene, rng, near=(5.0, 6.0))  # adds one (first call), then moves it far
+    before = len(scene.distractors)
+    place_look_alike_beside(scene, rng, near=near)
+    assert len(scene.distractors) == max(before, 1)
+    side = float(np.sqrt(np.prod(template.base_size * template.scale)))
+    dists = [np.linalg.norm(d.pos - template.pos) / side for d in scene.distractors]
+    assert any(near[0] - 1e-9 <= dd <= near[1] + 1e-9 for dd in dists)
+    assert all(d.mask.shape == template.mask.shape for d in scene.distractors)
+
+
+@pytest.mark.parametrize("probability", [-0.1, 1.5])
+def test_synthetic_source_rejects_a_bad_look_alike_probability(probability):
+    with pytest.raises(DatasetError, match="look_alike_probability"):
+        build_source("synthetic", look_alike_probability=probability)
+
+
+def test_synthetic_source_with_look_alikes_gives_three_views():
+    src = build_source("synthetic", look_alike_probability=1.0)
+    views = src.sample(np.random.default_rng(3))
+    assert len(views) == 3
+    assert all(f.shape == (240, 320, 3) and f.dtype == np.uint8 for f, _, _ in views)
+    assert views[0][2] and np.isfinite(views[0][1]).all()

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..eval.datasets import Sequence, load_dataset
 from ..lowlight import apply_low_light, sample_low_light
-from ..synth import TRAIN_SEEDS, Scene, SceneConfig, background_canvas
+from ..synth import TRAIN_SEEDS, Scene, SceneConfig, Sprite, background_canvas
 
 View = tuple[np.ndarray, np.ndarray, bool]
 
@@ -26,16 +26,44 @@ class Source(Protocol):
     def sample(self, rng: np.random.Generator) -> list[View]: ...
 
 
-class SyntheticSource:
-    """Three frames of one synthetic night scene (train seeds only), gaps of up to ``max_gap``."""
+def place_look_alike_beside(scene: Scene, rng: np.random.Generator, near: tuple[float, float] = (1.0, 2.5)) -> None:
+    """Move one look-alike (adding one if the scene has none) next to the target, ``near`` target sides
+    away (centre to centre), drifting with it.
 
-    def __init__(self, width: int = 320, height: int = 240, max_gap: int = 30) -> None:
+    Hard negatives for the tracker's discrimination: the synthetic night failures are gradual walks onto
+    a look-alike beside the target while the score stays high (model card, session 8). Uniformly placed
+    distractors rarely fall inside the search region next to the target, so the model seldom has to tell
+    the two apart.
+    """
+    t = scene.target
+    if not scene.distractors:
+        gain = rng.uniform(0.75, 1.25, 3)  # the same colour spread as the scene's own look-alikes
+        texture = np.clip(t.texture.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        scene.distractors.append(Sprite(texture, t.mask.copy(), t.pos.copy(), t.vel.copy(),
+                                        float(rng.uniform(0.8, 1.2))))
+    d = scene.distractors[int(rng.integers(0, len(scene.distractors)))]
+    side = float(np.sqrt(np.prod(t.base_size * t.scale)))
+    angle = rng.uniform(0, 2 * np.pi)
+    d.pos = t.pos + side * rng.uniform(*near) * np.array([np.cos(angle), np.sin(angle)])
+    d.vel = t.vel + rng.normal(0, 0.5, 2)
+
+
+class SyntheticSource:
+    """Three frames of one synthetic night scene (train seeds only), gaps of up to ``max_gap``; with
+    ``look_alike_probability`` a look-alike starts beside the target (:func:`place_look_alike_beside`)."""
+
+    def __init__(self, width: int = 320, height: int = 240, max_gap: int = 30,
+                 look_alike_probability: float = 0.0) -> None:
+        if not 0.0 <= look_alike_probability <= 1.0:
+            raise DatasetError(f"look_alike_probability must be in [0, 1], got {look_alike_probability}")
         self.cfg = SceneConfig(width=width, height=height, min_target=6, max_target=56)
         self.max_gap = max_gap
+        self.look_alike_probability = look_alike_probability
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         seed = int(rng.integers(TRAIN_SEEDS.start, TRAIN_SEEDS.stop))
         scene = Scene(seed, self.cfg, "train")
+        look_alike = rng.random() < self.look_alike_probability
         views: list[View] = []
         for k in range(3):
             for _ in range(40):  # advance until the target is (mostly) visible for templates
@@ -50,6 +78,8 @@ class SyntheticSource:
                     scene.target.pos = scene.cam.copy()
                     scene.occluders = []
             views.append((frame, box, bool(vis > 0.3 and np.isfinite(box).all())))
+            if k == 0 and look_alike:  # after the static template, whose loop may re-centre the target
+                place_look_alike_beside(scene, rng)
         return views
 
 
