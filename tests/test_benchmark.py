@@ -23,7 +23,8 @@ def test_fps_benchmark_writes_json(micro_export, tmp_path):
     rows = [x for x in rep["results"] if x["variant"] == "fp32" and x["provider"] == "CPUExecutionProvider"]
     assert {(r["threads"], r["spin"]) for r in rows} == {("default", True), ("default", False), (1, True), (1, False)}
     row = next(r for r in rows if r["threads"] == 1 and r["spin"])
-    assert next(r for r in rows if r["threads"] == "default")["resolved_threads"] == 0  # all cores
+    from matrack_rt.session import usable_physical_cores
+    assert next(r for r in rows if r["threads"] == "default")["resolved_threads"] == usable_physical_cores()
     assert any(r["provider"] == "opencv" and r["fps"] > 0 for r in rep["results"])
     prof = rep["profile"]["fp32"]
     assert prof["optimized_nodes"] > 10 and 0.99 <= sum(o["share"] for o in prof["top_ops"]) <= 1.0001 or \

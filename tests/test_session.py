@@ -1,4 +1,5 @@
 import shutil
+import os
 
 import numpy as np
 import pytest
@@ -118,23 +119,60 @@ def test_sessions_run_on_random_inputs(micro_export, rng):
     assert np.abs(tokens2 - tokens).max() > 1e-4  # and it depends on the dynamic crop
 
 
+def _fake_sysfs(root, topology):
+    """cpuN/topology/{physical_package_id,core_id} for each (package, core) of ``topology``, or no files at all
+    for None."""
+    for cpu, pc in enumerate(topology):
+        d = root / f"cpu{cpu}" / "topology"
+        d.mkdir(parents=True)
+        if pc is not None:
+            (d / "physical_package_id").write_text(f"{pc[0]}\n")
+            (d / "core_id").write_text(f"{pc[1]}\n")
+    return root
+
+
+@pytest.mark.parametrize("topology, expected", [
+    ([(0, 0), (0, 1)], 2),                     # two cores, no SMT
+    ([(0, 0), (0, 0), (0, 1), (0, 1)], 2),     # two cores with two hyperthreads each
+    ([(0, 0), (1, 0)], 2),                     # the same core id on two sockets
+    ([(0, 0), None], 0),                       # unreadable topology: leave it to onnxruntime
+])
+def test_usable_physical_cores(tmp_path, monkeypatch, topology, expected):
+    from matrack_rt.session import usable_physical_cores
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(len(topology))), raising=False)
+    assert usable_physical_cores(_fake_sysfs(tmp_path, topology)) == expected
+
+
+def test_usable_physical_cores_follows_the_affinity_mask(tmp_path, monkeypatch):
+    from matrack_rt.session import usable_physical_cores
+
+    sysfs = _fake_sysfs(tmp_path, [(0, 0), (0, 1), (0, 2), (0, 3)])
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {1, 3}, raising=False)  # e.g. taskset -c 1,3
+    assert usable_physical_cores(sysfs) == 2
+    monkeypatch.delattr(os, "sched_getaffinity", raising=False)  # macOS, Windows
+    assert usable_physical_cores(sysfs) == 0
+
+
 @pytest.mark.parametrize("props, expected", [
     ({"matrack_rt.intra_op_threads": "2", "matrack_rt.gflops": "0.9"}, 2),  # the model's own choice wins
     ({"matrack_rt.intra_op_threads": "1"}, 1),
-    ({"matrack_rt.gflops": "0.94"}, 0),                                      # else all cores
-    ({"matrack_rt.intra_op_threads": "many", "matrack_rt.gflops": "0.9"}, 0),  # malformed: ignored
+    ({"matrack_rt.gflops": "0.94"}, 3),                                      # else the physical cores
+    ({"matrack_rt.intra_op_threads": "many", "matrack_rt.gflops": "0.9"}, 3),  # malformed: ignored
 ])
-def test_default_intra_op_threads(props, expected):
+def test_default_intra_op_threads(tmp_path, monkeypatch, props, expected):
     from matrack_rt.session import default_intra_op_threads
 
-    assert default_intra_op_threads(props) == expected
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    assert default_intra_op_threads(props, _fake_sysfs(tmp_path, [(0, 0), (0, 1), (0, 2)])) == expected
 
 
 def test_auto_threads_and_spin_options(micro_export):
     from matrack_rt import OnnxModel
+    from matrack_rt.session import usable_physical_cores
 
     _, g1 = micro_export
-    assert OnnxModel(g1).intra_op_threads == 0  # no recommendation, no calibration: all cores
+    assert OnnxModel(g1).intra_op_threads == usable_physical_cores()  # no recommendation, no calibration
     assert OnnxModel(g1, intra_op_threads=2, spin=False).intra_op_threads == 2
     with pytest.raises(ValueError, match="spin"):
         OnnxModel(g1, spin="no")
@@ -147,6 +185,7 @@ def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_ex
     from matrack_rt import OnnxModel
     from matrack_rt.calibrate import calibrate, calibration_path
     from matrack_rt.cli import main
+    from matrack_rt.session import usable_physical_cores
 
     _, g1 = micro_export
     model = tmp_path / "m.onnx"
@@ -164,7 +203,7 @@ def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_ex
         path.write_text(json.dumps({**rec, **change}))
         assert not OnnxModel(model).calibrated
     path.write_text("{ not json")
-    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == 0
+    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == usable_physical_cores()
     assert main(["calibrate", str(model), "--frames", "5", "--out", str(tmp_path / "no" / "dir.json")]) == 2
 
 

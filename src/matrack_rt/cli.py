@@ -218,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--seed", type=int, default=0, help="offset into the evaluation seeds")
-    p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: the model's recommendation; 0 = all cores)")
+    p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -230,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
     p.add_argument("--out", help="write one x,y,w,h line per frame here (0,0,0,0 while not tracking)")
     p.add_argument("--video", help="write an annotated video here (.mp4)")
-    p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: the model's recommendation; 0 = all cores)")
+    p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--live", action="store_true", help="latest-frame policy for any source (default for URLs and cameras)")
     p.add_argument("--reconnect", type=int, default=5, help="live sources: reconnect attempts before giving up")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")

@@ -164,21 +164,43 @@ def default_providers() -> list[str]:
     return provs + ["CPUExecutionProvider"]
 
 
-def default_intra_op_threads(props: dict[str, str]) -> int:
+def usable_physical_cores(sysfs: str | os.PathLike = "/sys/devices/system/cpu") -> int:
+    """Physical cores this process may run on (Linux: its CPU affinity mask, hyperthreads of one core
+    counted once, from sysfs topology); 0 where that cannot be read (other systems), meaning "let
+    onnxruntime count"."""
+    if not hasattr(os, "sched_getaffinity"):
+        return 0
+    cores = set()
+    for cpu in sorted(os.sched_getaffinity(0)):
+        topo = Path(sysfs) / f"cpu{cpu}" / "topology"
+        try:
+            cores.add(((topo / "physical_package_id").read_text().strip(), (topo / "core_id").read_text().strip()))
+        except OSError:
+            return 0
+    return len(cores)
+
+
+def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "/sys/devices/system/cpu") -> int:
     """Threads for graph 1 when the caller did not choose and no calibration exists: the model's own
-    recommendation (``matrack_rt.intra_op_threads`` in its metadata), else 0 (all cores).
+    recommendation (``matrack_rt.intra_op_threads`` in its metadata), else the usable physical cores
+    (:func:`usable_physical_cores`), else 0 (onnxruntime's own count).
 
     Measured with benchmarks/fps.py on the 2-core development machines, the edge tracker was
     faster on 1 thread on one day's Intel Xeon and on 2 threads on another day's AMD EPYC (fp32, 2 vs
-    1 threads: 195 vs 134 FPS, later 280 vs 183): no rule holds across machines, so the default stays
-    onnxruntime's and ``matrack-rt calibrate`` measures the machine at hand.
+    1 threads: 195 vs 134 FPS, later 280 vs 183): no rule holds across machines, so the default is all
+    cores and ``matrack-rt calibrate`` measures the machine at hand. The count is given explicitly
+    rather than left at onnxruntime's 0: 0 uses the same number of threads but pins them to cores
+    (an explicit count does not), and on a shared host a pinned thread cannot leave a busy core. In
+    fps.py runs (sessions 7-8, int8, by round) the pinned default read 0.87-0.90x explicit 2 threads,
+    fp32 1.0-1.09x; an ad hoc probe read the reverse (1.06x / 0.94x): no measurable gain either way,
+    and with an explicit count the default is exactly the configuration of fps.py's fastest row.
     """
     if "matrack_rt.intra_op_threads" in props:
         try:
             return max(int(props["matrack_rt.intra_op_threads"]), 0)
         except ValueError:
             pass
-    return 0
+    return usable_physical_cores(sysfs)
 
 
 def _session(path: Path, providers: list[str], threads: int, spin: bool = True) -> ort.InferenceSession:
