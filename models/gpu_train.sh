@@ -3,25 +3,32 @@
 # needs it. Prepared here, not yet run (no GPU was lent to the session that wrote it).
 #   here:        python models/pack_gpu_data.py gpu_data        # < 64 MiB, see the script
 #   device call: bash models/gpu_train.sh gpu_data "$OUT"        # carry gpu_data; timeout ~600 s
-# Resumes from checkpoints/edge_real.pt (the committed compact checkpoint), trains 8 minutes of wall
-# clock on CUDA in bf16 with big batches, writes $OUT/edge_real_gpu/last.pt and a compact copy
-# $OUT/edge_real_gpu.pt to commit as the next checkpoints/edge_real.pt after checking it on dev/.
+# Resumes from $CKPT (default checkpoints/edge_d3n.pt, the committed compact checkpoint of the pruned
+# 3-block model; checkpoints/edge_real.pt for the 6-block one), with that checkpoint's architecture
+# (depth, MLP width, head, search floor), trains 8 minutes of wall clock on CUDA in bf16 with big batches,
+# writes $OUT/gpu_stage/last.pt and a compact copy $OUT/gpu_stage.pt to commit as the next $CKPT after
+# checking it on dev/.
 set -euo pipefail
 data="${1:-gpu_data}"
 out="${2:-${OUT:-runs}}"
 minutes="${MINUTES:-8}"
+ckpt="${CKPT:-checkpoints/edge_d3n.pt}"
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 python -c "import torch, cv2; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.__version__, torch.cuda.get_device_name())"
-step=$(python -c "import torch; print(torch.load('checkpoints/edge_real.pt', map_location='cpu', weights_only=True)['step'])")
-# the checkpoint's crop rule goes on (search-region floor: a model property, configs/edge_real.toml)
-floor=$(python -c "import torch; print(torch.load('checkpoints/edge_real.pt', map_location='cpu', weights_only=True)['config'].get('search_min_side', 0))")
+step=$(python -c "import torch; print(torch.load('$ckpt', map_location='cpu', weights_only=True)['step'])")
+# the checkpoint's architecture and crop rule go on (model properties, as in configs/edge_d3n.toml)
+overrides=$(python -c "
+import torch
+c = torch.load('$ckpt', map_location='cpu', weights_only=True)['config']
+keep = {k: c[k] for k in ('search_min_side', 'depth', 'mlp_ratio', 'head_channels') if k in c}
+print(', '.join(f'{k} = {v}' for k, v in keep.items()))")
 mkdir -p "$out"
 cat > "$out/gpu.toml" <<TOML
-name = "edge_real_gpu"
+name = "gpu_stage"
 model = "edge"
-model_overrides = { search_min_side = $floor }
-out_dir = "$out/edge_real_gpu"
-resume_from = "checkpoints/edge_real.pt"
+model_overrides = { $overrides }
+out_dir = "$out/gpu_stage"
+resume_from = "$ckpt"
 steps = $((step + 3000))
 batch_size = 128
 lr = 2e-4
@@ -54,10 +61,11 @@ weight = 2.0
 [[sources]]
 kind = "synthetic"
 weight = 1.0
+options = { look_alike_probability = 0.5 }
 
 [ntc]
 steps = 0
 TOML
 python -m matrack_rt.train "$out/gpu.toml"
-python -m matrack_rt.train --compact "$out/edge_real_gpu/last.pt" "$out/edge_real_gpu.pt"
+python -m matrack_rt.train --compact "$out/gpu_stage/last.pt" "$out/gpu_stage.pt"
 nvidia-smi --query-gpu=name,memory.used --format=csv > "$out/gpu.csv" || true
