@@ -171,3 +171,34 @@ def test_restarts_must_be_a_positive_integer(value, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["report", str(tmp_path), "--dataset", "otb", "--root", str(tmp_path), "--restarts", value])
     assert "integer >= 1" in capsys.readouterr().err
+
+
+def test_report_against_pairs_each_sequence(tmp_path, capsys):
+    import json
+
+    root, results = tmp_path / "night", tmp_path / "results"
+    write_dataset(root, 3, 8, cfg=SMALL)
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--tracker", "static",
+                 "--results", str(results), "--quiet"]) == 0
+    first, worse = results / "synthetic" / "FirstBox", results / "synthetic" / "Shifted"
+    worse.mkdir()
+    for f in first.glob("*.txt"):  # the same boxes moved by a few pixels: never better, on every sequence
+        if not f.name.endswith("_time.txt"):
+            boxes = np.loadtxt(f, delimiter=",", ndmin=2)
+            boxes[:, :2] += 3.0
+            np.savetxt(worse / f.name, boxes, delimiter=",", fmt="%.3f")
+    out = tmp_path / "t.json"
+    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--against", "FirstBox",
+                 "--json", str(out)]) == 0
+    assert "against FirstBox" in capsys.readouterr().out
+    t = json.loads(out.read_text())
+    d = t["Shifted"]["paired"]
+    per = {s["name"]: s["auc"] for s in t["FirstBox"]["per_sequence"]}
+    diffs = [s["auc"] - per[s["name"]] for s in t["Shifted"]["per_sequence"]]
+    assert d["against"] == "FirstBox" and d["mean"] == pytest.approx(np.mean(diffs)) and d["mean"] < 0
+    assert d["sem"] == pytest.approx(np.std(diffs, ddof=1) / np.sqrt(3))
+    assert (d["wins"], d["losses"] + d["ties"], d["sequences"]) == (0, 3, 3)
+    assert "paired" not in t["FirstBox"]
+    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--against", "Nobody"]) == 2
+    err = capsys.readouterr().err
+    assert "Nobody" in err and "FirstBox" in err

@@ -109,12 +109,17 @@ def cmd_eval(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .eval.runner import format_breakdown, format_table, report, save_plots
+    from .eval.runner import format_breakdown, format_paired, format_table, paired_against, report, save_plots
 
     table = report(args.results, args.dataset, args.root, args.sequences, args.trackers, args.restarts)
+    paired = paired_against(table, args.against) if args.against else {}
     print(format_table(args.dataset, table))
     if args.per_sequence:
         print(format_breakdown(table))
+    if paired:
+        print(format_paired(args.against, paired))
+        for name, d in paired.items():
+            table[name]["paired"] = {"against": args.against, **d}
     if args.json:
         Path(args.json).write_text(json.dumps(
             {k: {m: (v.tolist() if isinstance(v, np.ndarray) else v) for m, v in s.items()} for k, s in table.items()},
@@ -270,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="also write the table (with curves, per-sequence scores and the target-size breakdown) as JSON")
     p.add_argument("--per-sequence", action="store_true",
                    help="also print AUC per sequence (with its median target size) and per target-size bin")
+    p.add_argument("--against", metavar="TRACKER",
+                   help="also compare every tracker with this one, sequence by sequence on the same frames: mean "
+                        "AUC difference, its standard error, wins / losses / ties")
     p.add_argument("--plots", help="write success/precision PNGs to this folder (needs matplotlib)")
     p.set_defaults(func=cmd_report)
 

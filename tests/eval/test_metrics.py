@@ -4,7 +4,8 @@ import pytest
 from matrack_rt.errors import InvalidBoxError
 from matrack_rt.eval.metrics import (
     NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS, center_distances,
-    dataset_scores, ope_scores, overlap_ratio, scores_by_size, size_bin_label, success_curve, target_size_px,
+    dataset_scores, ope_scores, overlap_ratio, paired_auc_difference, scores_by_size, size_bin_label, success_curve,
+    target_size_px,
 )
 
 
@@ -156,3 +157,23 @@ def test_scores_by_size_averages_within_bins_and_skips_empty_ones():
     assert list(out) == ["<8", ">=32"]
     assert out["<8"] == {"sequences": 2, "auc": pytest.approx(0.3), "precision": pytest.approx(0.5)}
     assert out[">=32"]["sequences"] == 1 and out[">=32"]["auc"] == pytest.approx(0.9)
+
+
+@pytest.mark.parametrize("a, b, mean, sem, wins, losses, ties", [
+    ({"x": 0.5, "y": 0.7}, {"x": 0.4, "y": 0.4}, 0.2, 0.1, 2, 0, 0),      # diffs 0.1, 0.3
+    ({"x": 0.5, "y": 0.2, "z": 0.3}, {"x": 0.5, "y": 0.4, "z": 0.1}, 0.0, 0.2 / 3 ** 0.5, 1, 1, 1),  # diffs 0, -0.2, 0.2
+    ({"x": 0.6}, {"x": 0.5}, 0.1, 0.0, 1, 0, 0),                           # one sequence: no spread
+])
+def test_paired_auc_difference(a, b, mean, sem, wins, losses, ties):
+    out = paired_auc_difference(a, b)
+    assert out["mean"] == pytest.approx(mean) and out["sem"] == pytest.approx(sem)
+    assert (out["wins"], out["losses"], out["ties"], out["sequences"]) == (wins, losses, ties, len(a))
+
+
+@pytest.mark.parametrize("a, b, message", [
+    ({"x": 0.5}, {"y": 0.5}, "different sequences"),
+    ({}, {}, "no sequences"),
+])
+def test_paired_auc_difference_errors(a, b, message):
+    with pytest.raises(InvalidBoxError, match=message):
+        paired_auc_difference(a, b)

@@ -152,3 +152,20 @@ def scores_by_size(per_sequence: list[dict], edges: tuple[float, ...] = SIZE_BIN
     return {label: {"sequences": len(v), "auc": float(np.mean([s["auc"] for s in v])),
                     "precision": float(np.mean([s["precision"] for s in v]))} for label, v in bins.items()}
 
+
+
+def paired_auc_difference(a: dict[str, float], b: dict[str, float]) -> dict:
+    """Tracker A against tracker B on the same sequences (name -> AUC each): the mean of the
+    per-sequence differences A - B, its standard error, and how many sequences A wins, loses and ties
+    (within 1e-9). Paired, because both ran on the same frames: a sequence that is hard for both
+    cancels out, so the spread says how far a gap between two trackers is more than the chaos of
+    single runs (the ship rules of benchmarks/results/eval/ compare such gaps)."""
+    if set(a) != set(b):
+        raise InvalidBoxError(f"the two trackers were scored on different sequences: only in A {sorted(set(a) - set(b))}, "
+                              f"only in B {sorted(set(b) - set(a))}")
+    if not a:
+        raise InvalidBoxError("no sequences to compare")
+    d = np.array([a[k] - b[k] for k in sorted(a)], float)
+    return {"mean": float(d.mean()), "sem": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0,
+            "wins": int((d > 1e-9).sum()), "losses": int((d < -1e-9).sum()), "ties": int((np.abs(d) <= 1e-9).sum()),
+            "sequences": len(d)}

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from .datasets import Sequence, load_dataset, read_boxes, restart_segments
-from .metrics import dataset_scores, mean_of_runs, ope_scores, scores_by_size, target_size_px
+from .metrics import dataset_scores, mean_of_runs, ope_scores, paired_auc_difference, scores_by_size, target_size_px
 from .trackers import TrackerSpec
 
 
@@ -156,6 +156,23 @@ def format_table(dataset: str, table: dict[str, dict]) -> str:
     for name, s in sorted(table.items(), key=lambda kv: -kv[1]["auc"]):
         lines.append(f"{name:<26}{100 * s['precision']:>7.1f}{100 * s['norm_precision']:>8.1f}"
                      f"{100 * s['auc']:>7.1f}{100 * s.get('auc_sem', 0.0):>7.1f}{s['fps']:>11.1f}")
+    return "\n".join(lines)
+
+
+def paired_against(table: dict[str, dict], reference: str) -> dict[str, dict]:
+    """Every other tracker of ``table`` against ``reference``, per-sequence AUC paired
+    (:func:`~matrack_rt.eval.metrics.paired_auc_difference`)."""
+    if reference not in table:
+        raise DatasetError(f"--against {reference!r}: no such tracker in these results; they hold {sorted(table)}")
+    auc = {n: {s["name"]: s["auc"] for s in t["per_sequence"]} for n, t in table.items()}
+    return {n: paired_auc_difference(auc[n], auc[reference]) for n in sorted(table) if n != reference}
+
+
+def format_paired(reference: str, paired: dict[str, dict]) -> str:
+    """AUC difference (x100) against the reference: mean ± standard error, wins / losses / ties."""
+    lines = [f"against {reference} (per-sequence AUC, paired)", f"{'Tracker':<30}{'dAUC':>7}{'±SE':>7}{'win/loss/tie':>14}"]
+    for n, d in sorted(paired.items(), key=lambda kv: -kv[1]["mean"]):
+        lines.append(f"{n:<30}{100 * d['mean']:>+7.1f}{100 * d['sem']:>7.1f}{d['wins']:>6}/{d['losses']}/{d['ties']}")
     return "\n".join(lines)
 
 
