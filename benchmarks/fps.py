@@ -10,7 +10,7 @@
 Per model variant x execution provider x thread count: warm-up, then N tracked frames (real decoded
 frames: the synthetic night clip, or your video), p50/p90/p99 latency and FPS end to end, split into
 crop/preprocess, graph 1, NTC graph, decode/postprocess and the rest of the Python around the
-sessions. Rows take turns: every row tracks a share of its frames in each of ``--rounds`` rounds, so a
+sessions. Rows take turns (a fresh order each round, an untimed ``--settle-ms`` pause after each turn): every row tracks a share of its frames in each of ``--rounds`` rounds, so a
 host that slows down mid-run slows every row alike, and ``*_by_round`` ratios compare frames timed
 close together. In the same run: the torch reference model (eager, same frames, same tracker logic) and,
 optionally, OpenCV's TrackerNano with the NanoTrack v2 files, so every ratio comes from one run.
@@ -247,14 +247,23 @@ def chunks(n: int, rounds: int) -> list[int]:
     return [n // rounds + (1 if r < n % rounds else 0) for r in range(rounds)]
 
 
-def run_rounds(rows: list[tuple[ClipRow, int]], rounds: int, log=print) -> None:
-    """Each (row, frames) tracks its frames in ``rounds`` turns; the order rotates every round so that
-    no row always follows the same neighbour (whose idle threads may still spin)."""
+def turn_order(n_rows: int, round_index: int) -> list[int]:
+    """The rows' order in one round: a fresh (seeded) permutation each round, so that a row does not
+    keep following the same neighbour. Rotating a fixed order did keep it (session 9): a row that runs
+    right after a multi-thread row shares the cores with that row's idle pool threads while they still
+    spin, and read 0.77x an identical row (fps_cpu_session9_row_order.json; with --spin off they agree)."""
+    return [int(j) for j in np.random.default_rng(round_index).permutation(n_rows)]
+
+
+def run_rounds(rows: list[tuple[ClipRow, int]], rounds: int, log=print, settle_s: float = 0.0) -> None:
+    """Each (row, frames) tracks its frames in ``rounds`` turns in :func:`turn_order`, pausing
+    ``settle_s`` (untimed) after each turn so the row's spinning threads go to sleep before the next row."""
     plan = [chunks(n, rounds) for _, n in rows]
     for r in range(rounds):
-        for k in range(len(rows)):
-            j = (k + r) % len(rows)
+        for j in turn_order(len(rows), r):
             rows[j][0].run(plan[j][r])
+            if settle_s:
+                time.sleep(settle_s)
         log(f"  round {r + 1}/{rounds} done", flush=True)
 
 
@@ -464,6 +473,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=30)
     ap.add_argument("--rounds", type=int, default=5,
                     help="rows take turns in this many rounds, so host drift affects every row alike (1: one row after another)")
+    ap.add_argument("--settle-ms", type=float, default=200.0,
+                    help="untimed pause after each row's turn, so its idle threads stop spinning before the next row")
     ap.add_argument("--threads", default="default,1,2",
                     help="comma-separated graph-1 intra-op thread counts; 'default' = what Tracker() picks")
     ap.add_argument("--spin", default="on", help="comma-separated: on, off (intra-op threads spinning while idle)")
@@ -482,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", action="store_true", help="onnxruntime's per-operator profile of graph 1 (1 thread)")
     ap.add_argument("--json", type=Path, help="write all results here")
     args = ap.parse_args(argv)
+    if args.settle_ms < 0:
+        ap.error(f"--settle-ms must be >= 0, got {args.settle_ms}")
     if args.rounds < 1 or args.frames < 1:
         ap.error(f"--rounds and --frames must be at least 1, got {args.rounds} and {args.frames}")
 
@@ -562,7 +575,8 @@ def main(argv: list[str] | None = None) -> int:
     rounds = min(args.rounds, min((n for *_, n in rows), default=1))  # no empty turns
     report["rounds"] = rounds
     print(f"{len(rows)} rows, {rounds} rounds of turns")
-    run_rounds([(row, n) for *_, row, n in rows], rounds)
+    report["settle_ms"] = args.settle_ms
+    run_rounds([(row, n) for *_, row, n in rows], rounds, settle_s=args.settle_ms / 1000)
     print(hdr)
     for kind, fields, row, _ in rows:
         r = {**fields, **row.result()}

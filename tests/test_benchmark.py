@@ -46,7 +46,7 @@ def test_fps_rounds_split_frames_evenly(n, rounds, expected):
     assert fps.chunks(n, rounds) == expected
 
 
-def test_fps_rows_take_turns_in_rotating_order():
+def test_fps_rows_take_turns_in_a_fresh_order_each_round():
     fps = _fps_module()
     order = []
 
@@ -57,8 +57,27 @@ def test_fps_rows_take_turns_in_rotating_order():
         def run(self, n):
             order.append((self.name, n))
 
-    fps.run_rounds([(Row("a"), 4), (Row("b"), 2), (Row("c"), 3)], 2, log=lambda *a, **k: None)
-    assert order == [("a", 2), ("b", 1), ("c", 2), ("b", 1), ("c", 1), ("a", 2)]
+    rows = [(Row("a"), 8), (Row("b"), 4), (Row("c"), 6), (Row("d"), 8)]
+    fps.run_rounds(rows, 4, log=lambda *a, **k: None)
+    turns = [order[4 * r:4 * r + 4] for r in range(4)]
+    assert all(sorted(name for name, _ in t) == ["a", "b", "c", "d"] for t in turns)  # everyone once a round
+    assert sorted(n for name, n in order if name == "c") == [1, 1, 2, 2]  # its frames, split over the rounds
+    for r, t in enumerate(turns):
+        assert [name for name, _ in t] == ["abcd"[j] for j in fps.turn_order(4, r)]
+    before = {}  # a row's predecessors within rounds: not always the same one
+    for t in turns:
+        for (p, _), (q, _) in zip(t, t[1:]):
+            before.setdefault(q, set()).add(p)
+    assert max(len(v) for v in before.values()) >= 2
+
+
+@pytest.mark.parametrize("rows", [2, 5, 17])
+def test_fps_turn_order_is_a_permutation_that_changes(rows):
+    fps = _fps_module()
+    orders = [fps.turn_order(rows, r) for r in range(8)]
+    assert all(sorted(o) == list(range(rows)) for o in orders)
+    assert len({tuple(o) for o in orders}) > 1
+    assert orders[3] == fps.turn_order(rows, 3)  # seeded: the same run orders rows the same way
 
 
 @pytest.mark.parametrize("a, b, median, lo, hi", [([2, 4, 6], [1, 2, 2], 2.0, 2.0, 3.0), ([1.0], [4.0], 0.25, 0.25, 0.25)])
