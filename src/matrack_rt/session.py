@@ -190,10 +190,9 @@ def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "
     1 threads: 195 vs 134 FPS, later 280 vs 183): no rule holds across machines, so the default is all
     cores and ``matrack-rt calibrate`` measures the machine at hand. The count is given explicitly
     rather than left at onnxruntime's 0: 0 uses the same number of threads but pins them to cores
-    (an explicit count does not), and on a shared host a pinned thread cannot leave a busy core. In
-    fps.py runs (sessions 7-8, int8, by round) the pinned default read 0.87-0.90x explicit 2 threads,
-    fp32 1.0-1.09x; an ad hoc probe read the reverse (1.06x / 0.94x): no measurable gain either way,
-    and with an explicit count the default is exactly the configuration of fps.py's fastest row.
+    (an explicit count does not), and on a shared host a pinned thread cannot leave a busy core. Speed
+    does not decide it: in fps.py with settled, reshuffled turns (fps_cpu_session9_settled.json, int8
+    by whole run) pinned 0 read 0.86x explicit 2 for one model and 1.03x for the other.
     """
     if "matrack_rt.intra_op_threads" in props:
         try:

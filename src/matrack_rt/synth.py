@@ -141,6 +141,15 @@ def make_target(rng: np.random.Generator, canvas: np.ndarray, min_side: int, max
     return Sprite(tex.astype(np.uint8), _shape_mask(rng, h, w), np.zeros(2), np.zeros(2))
 
 
+def make_look_alike(rng: np.random.Generator, target: Sprite, centre: np.ndarray, spread: np.ndarray,
+                    speed: float) -> Sprite:
+    """A distractor with the target's shape and texture (colour x0.75-1.25), placed uniformly within
+    ``spread`` px of ``centre``, moving at about ``speed`` px per frame, scale 0.8-1.2."""
+    texture = np.clip(target.texture.astype(np.float32) * rng.uniform(0.75, 1.25, 3), 0, 255).astype(np.uint8)
+    pos = centre + rng.uniform(-1.0, 1.0, 2) * spread
+    return Sprite(texture, target.mask.copy(), pos, rng.normal(0, speed, 2), float(rng.uniform(0.8, 1.2)))
+
+
 def paste(frame: np.ndarray, sprite: Sprite, centre: np.ndarray, scale: float) -> np.ndarray:
     """Alpha-paste a scaled sprite in place; returns its mask in frame coordinates (bool)."""
     fh, fw = frame.shape[:2]
@@ -213,14 +222,9 @@ class Scene:
         self.target.pos = self.cam + rng.uniform(-0.3, 0.3, 2) * [cfg.width, cfg.height]
         self.target.vel = rng.normal(0, cfg.target_speed, 2)
         self.target.scale_rate = rng.normal(0, 0.004)
-        self.distractors = []
-        for _ in range(int(rng.integers(0, cfg.max_distractors + 1))):
-            d = Sprite(
-                np.clip(self.target.texture.astype(np.float32) * rng.uniform(0.75, 1.25, 3), 0, 255).astype(np.uint8),
-                self.target.mask.copy(), self.cam + rng.uniform(-0.45, 0.45, 2) * [cfg.width, cfg.height],
-                rng.normal(0, cfg.target_speed, 2), float(rng.uniform(0.8, 1.2)),
-            )
-            self.distractors.append(d)
+        self.distractors = [make_look_alike(rng, self.target, self.cam, 0.45 * np.array([cfg.width, cfg.height]),
+                                            cfg.target_speed)
+                            for _ in range(int(rng.integers(0, cfg.max_distractors + 1)))]
         self.occluders = []
         for _ in range(int(rng.integers(0, cfg.max_occluders + 1))):
             ow, oh = rng.uniform(0.05, 0.2) * cfg.width, rng.uniform(0.1, 0.5) * cfg.height

@@ -153,7 +153,6 @@ def scores_by_size(per_sequence: list[dict], edges: tuple[float, ...] = SIZE_BIN
                     "precision": float(np.mean([s["precision"] for s in v]))} for label, v in bins.items()}
 
 
-
 def paired_auc_difference(a: dict[str, float], b: dict[str, float]) -> dict:
     """Tracker A against tracker B on the same sequences (name -> AUC each): the mean of the
     per-sequence differences A - B, its standard error, and how many sequences A wins, loses and ties

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import DatasetError
 from ..eval.datasets import Sequence, load_dataset
 from ..lowlight import apply_low_light, sample_low_light
-from ..synth import TRAIN_SEEDS, Scene, SceneConfig, Sprite, background_canvas
+from ..synth import TRAIN_SEEDS, Scene, SceneConfig, background_canvas, make_look_alike
 
 View = tuple[np.ndarray, np.ndarray, bool]
 
@@ -36,11 +36,8 @@ def place_look_alike_beside(scene: Scene, rng: np.random.Generator, near: tuple[
     the two apart.
     """
     t = scene.target
-    if not scene.distractors:
-        gain = rng.uniform(0.75, 1.25, 3)  # the same colour spread as the scene's own look-alikes
-        texture = np.clip(t.texture.astype(np.float32) * gain, 0, 255).astype(np.uint8)
-        scene.distractors.append(Sprite(texture, t.mask.copy(), t.pos.copy(), t.vel.copy(),
-                                        float(rng.uniform(0.8, 1.2))))
+    if not scene.distractors:  # placed and set moving below
+        scene.distractors.append(make_look_alike(rng, t, t.pos, np.zeros(2), scene.cfg.target_speed))
     d = scene.distractors[int(rng.integers(0, len(scene.distractors)))]
     side = float(np.sqrt(np.prod(t.base_size * t.scale)))
     angle = rng.uniform(0, 2 * np.pi)
