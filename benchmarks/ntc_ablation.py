@@ -74,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
                                             "growth:max_scale:delay (1:1:0 = hold still)")
     ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
     ap.add_argument("--restarts", type=int, default=1, help="runs per sequence from later starts (1 = one pass)")
+    ap.add_argument("--sweep-only", action="store_true",
+                    help="stop after the sweeps (skip the updates on / off / band arms)")
     ap.add_argument("--json", help="write the result here too")
     args = ap.parse_args(argv)
     bands = []
@@ -113,6 +115,11 @@ def main(argv: list[str] | None = None) -> int:
         best = max(sweep, key=lambda k: (sweep[k], -k.max_scale, -k.growth, k.delay))
         options["lost_search"] = best
         res["lost_search"] = dataclasses.asdict(best)
+    if args.sweep_only:
+        if not (args.lost_thresholds or searches):
+            ap.error("--sweep-only needs --lost-thresholds or --lost-searches")
+        _write_and_print(res, args.json)
+        return 0
     res["updates_on"] = run_arm(model, seqs, frames, args.restarts, **options)
     res["updates_off"] = run_arm(model, seqs, frames, args.restarts, template_updates=False, **options)
     res["paper_band"] = run_arm(model, seqs, frames, args.restarts, update_band=(0.3, 0.8), **options)
@@ -124,11 +131,15 @@ def main(argv: list[str] | None = None) -> int:
         r = res[arm]
         print(f"{arm:12s} AUC {r['auc']:5.1f}  updates {r['updates']:4d} / {r['ntc_runs']:4d} NTC runs "
               f"({r['sequences_with_updates']}/{len(seqs)} sequences), mean s_c {r['confidence_mean']}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(res, indent=2))
-    print(json.dumps({k: v for k, v in res.items() if not isinstance(v, dict)}))
+    _write_and_print(res, args.json)
     return 0
+
+
+def _write_and_print(res: dict, json_path: str | None) -> None:
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(res, indent=2))
+    print(json.dumps({k: v for k, v in res.items() if not isinstance(v, dict)}))
 
 
 if __name__ == "__main__":

@@ -87,9 +87,14 @@ def test_fps_round_ratio(a, b, median, lo, hi):
 
 
 def _fps_module():
+    return _load_script("fps")
+
+
+def _load_script(name: str):
+    """A benchmarks/ script as a module (they are scripts, not a package)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("fps_bench", ROOT / "benchmarks" / "fps.py")
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "benchmarks" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -171,3 +176,31 @@ def test_gpu_torch_benchmark_rejects_unknown_dtype(tmp_path):
                         "--device", "cpu", "--json", str(tmp_path / "x.json")], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "unknown dtypes ['fp8']" in r.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+def test_ntc_ablation_sweep_only_stops_after_the_sweeps(micro_export, tmp_path):
+    rep, _ = _ntc_ablation(micro_export, tmp_path, 10, 1_000_320, "--lost-searches", "1:1:0,1.5:2:1", "--sweep-only")
+    assert set(rep["lost_search_sweep"]) == {"1:1:0", "1.5:2:1"}
+    assert not {"updates_on", "updates_off", "paper_band"} & set(rep)
+
+
+@pytest.mark.parametrize("guard_scores, chosen", [
+    # hold-still 50: the 1.5:3:3 arm has the best mean but falls 2 below it on the guard set -> next best
+    ({"1:1:0": 50.0, "1.5:3:3": 48.0, "1.5:3:10": 49.5}, "1.5:3:10"),
+    # every arm within 1 -> the best mean
+    ({"1:1:0": 50.0, "1.5:3:3": 49.5, "1.5:3:10": 49.5}, "1.5:3:3"),
+    # only holding still is within 1
+    ({"1:1:0": 50.0, "1.5:3:3": 45.0, "1.5:3:10": 48.9}, "1:1:0"),
+])
+def test_choose_lost_search_keeps_the_guard_set_within_tolerance(guard_scores, chosen):
+    choose = _load_script("choose_lost_search").choose_lost_search
+    other = {"1:1:0": 40.0, "1.5:3:3": 50.0, "1.5:3:10": 45.0}
+    assert choose({"devr5": guard_scores, "dark0": other}, "devr5", 1.0) == chosen
+
+
+def test_choose_lost_search_refuses_mismatched_sets():
+    choose = _load_script("choose_lost_search").choose_lost_search
+    with pytest.raises(ValueError, match="different arms"):
+        choose({"a": {"1:1:0": 1.0}, "b": {"1:1:0": 1.0, "2:2:2": 1.0}}, "a", 1.0)
+    with pytest.raises(ValueError, match="hold-still"):
+        choose({"a": {"2:2:2": 1.0}}, "a", 1.0)

@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# Judge a training stage against the shipped model and NanoTrack v2 on the same frames, as the stage
+# rules in benchmarks/results/eval/ship_rule_session*.txt ask: export the checkpoint, choose its lost
+# threshold and lost-target search on validation data only (dev/ OPE for the threshold; dev/ with 5
+# restarts, darkened seed 0 and data/synth_night_val for the search), write both int8 recipes (dynamic;
+# dynamic + static head convolutions), track every report set and print one table per set with the
+# paired difference to the shipped int8 file.
+#
+#   bash benchmarks/candidate.sh baselines [RESULTS]      # the shipped fp32 + int8 files and NanoTrack (once)
+#   bash benchmarks/candidate.sh CKPT NAME [RESULTS]      # files in runs/cand_NAME, table in RESULTS/table_NAME.txt
+#
+# Needs data/dev_night{,_s1,_s2}, data/synth_night_val and data/synth_night_eval (models/build_default.sh
+# writes them). DARK_SEEDS (default "0 1 2": data/dev_night, data/dev_night_sN) and SYNTH_EVAL (default
+# data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen. Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then
+# deterministic, whatever else the machine is doing (only the FPS column depends on the load).
+set -euo pipefail
+dev=../shared/data/real/dev
+shipped=MATrack-edge-d3b-int8
+seeds=${DARK_SEEDS:-0 1 2} synth=${SYNTH_EVAL:-data/synth_night_eval}
+dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
+for d in data/dev_night data/synth_night_val "$synth" $(for sd in $seeds; do dark $sd; done); do
+  [ -d $d ] || { echo "candidate.sh: $d is missing (see models/build_default.sh steps 2-3)" >&2; exit 2; }
+done
+
+eval_all() {  # TRACKER MODEL NAME RESULTS
+  local model=() res=$4
+  [ "$2" != "-" ] && model=(--model "$2")
+  local common=(--tracker "$1" "${model[@]}" --name "$3" --workers 2 --quiet)
+  matrack-rt eval --dataset otb --root $dev --results "$res/dev" "${common[@]}"
+  matrack-rt eval --dataset otb --root $dev --results "$res/dev" --restarts 5 "${common[@]}"
+  for sd in $seeds; do
+    matrack-rt eval --dataset uavdark135 --root "$(dark $sd)" --results "$res/dark_s$sd" "${common[@]}"
+  done
+  matrack-rt eval --dataset synthetic --root "$synth" --results "$res/synth" "${common[@]}"
+}
+
+table() {  # RESULTS
+  local res=$1 vs=(--against $shipped)
+  echo "== dev/ OPE"; matrack-rt report "$res/dev" --dataset otb --root $dev "${vs[@]}"
+  echo "== dev/, 5 restarts"; matrack-rt report "$res/dev" --dataset otb --root $dev --restarts 5 "${vs[@]}"
+  for sd in $seeds; do
+    echo "== darkened seed $sd"; matrack-rt report "$res/dark_s$sd" --dataset uavdark135 --root "$(dark $sd)" "${vs[@]}"
+  done
+  echo "== synthetic ($synth)"; matrack-rt report "$res/synth" --dataset synthetic --root "$synth" "${vs[@]}"
+}
+
+if [ "${1:-}" = baselines ]; then
+  RES=${2:-results/candidates}
+  eval_all matrack models/matrack_edge.onnx MATrack-edge-d3b "$RES"
+  eval_all matrack models/matrack_edge.int8.onnx $shipped "$RES"
+  eval_all nano ../shared/peers/nanotrack_v2 NanoTrackV2 "$RES"
+  exit 0
+fi
+
+ck=${1:?usage: candidate.sh CKPT NAME [RESULTS] | candidate.sh baselines [RESULTS]} name=${2:?NAME}
+RES=${3:-results/candidates}
+out=runs/cand_$name
+[ -f "$ck" ] || { echo "candidate.sh: no checkpoint $ck" >&2; exit 2; }
+[ -d "$RES/dev/otb/$shipped" ] || { echo "candidate.sh: run 'candidate.sh baselines $RES' first" >&2; exit 2; }
+mkdir -p $out/sweep
+python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_edge
+thr=$(python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev \
+      --lost-thresholds 0,0.1,0.2,0.3 --sweep-only --json $out/lost_threshold.json | tail -1 \
+      | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
+arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
+  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_devr5.json > /dev/null &
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark135 --root data/dev_night \
+  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_dark0.json > /dev/null
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val \
+  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval.json > /dev/null
+wait
+search=$(python benchmarks/choose_lost_search.py devr5=$out/ls_devr5.json dark0=$out/ls_dark0.json \
+         synthval=$out/ls_synthval.json --table $out/lost_search.txt 2>/dev/null)
+echo "lost threshold $thr, lost search $search"
+python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \
+  --update-band 0.3,0.8 --lost-search ${search//:/,}
+python export/quantize.py $out/matrack_edge.onnx --int8-dynamic
+mkdir -p $out/head && cp $out/matrack_edge.onnx $out/matrack_edge.ntc.onnx $out/head/
+python export/quantize.py $out/head/matrack_edge.onnx --int8-dynamic --static-convs head \
+  --calib-dataset otb --calib-root ../shared/data/real/train
+eval_all matrack $out/matrack_edge.onnx MATrack-$name "$RES"
+eval_all matrack $out/matrack_edge.int8.onnx MATrack-$name-int8 "$RES"
+eval_all matrack $out/head/matrack_edge.int8.onnx MATrack-$name-int8head "$RES"
+table "$RES" | tee "$RES/table_$name.txt"
