@@ -34,14 +34,17 @@ eval_all() {  # TRACKER MODEL NAME RESULTS
   matrack-rt eval --dataset synthetic --root "$synth" --results "$res/synth" "${common[@]}"
 }
 
-table() {  # RESULTS
-  local res=$1 vs=(--against $shipped)
-  echo "== dev/ OPE"; matrack-rt report "$res/dev" --dataset otb --root $dev "${vs[@]}"
-  echo "== dev/, 5 restarts"; matrack-rt report "$res/dev" --dataset otb --root $dev --restarts 5 "${vs[@]}"
+table() {  # RESULTS NAME: one table per set, its JSON in RESULTS/report_NAME_<set>.json (benchmarks/ship_check.py)
+  local res=$1 vs=(--against $shipped) j="$1/report_$2"
+  echo "== dev/ OPE"; matrack-rt report "$res/dev" --dataset otb --root $dev "${vs[@]}" --json ${j}_dev.json
+  echo "== dev/, 5 restarts"
+  matrack-rt report "$res/dev" --dataset otb --root $dev --restarts 5 "${vs[@]}" --json ${j}_dev_r5.json
   for sd in $seeds; do
-    echo "== darkened seed $sd"; matrack-rt report "$res/dark_s$sd" --dataset uavdark135 --root "$(dark $sd)" "${vs[@]}"
+    echo "== darkened seed $sd"
+    matrack-rt report "$res/dark_s$sd" --dataset uavdark135 --root "$(dark $sd)" "${vs[@]}" --json ${j}_dark_s$sd.json
   done
-  echo "== synthetic ($synth)"; matrack-rt report "$res/synth" --dataset synthetic --root "$synth" "${vs[@]}"
+  echo "== synthetic ($synth)"
+  matrack-rt report "$res/synth" --dataset synthetic --root "$synth" "${vs[@]}" --json ${j}_synth.json
 }
 
 if [ "${1:-}" = baselines ]; then
@@ -82,4 +85,5 @@ python export/quantize.py $out/head/matrack_edge.onnx --int8-dynamic --static-co
 eval_all matrack $out/matrack_edge.onnx MATrack-$name "$RES"
 eval_all matrack $out/matrack_edge.int8.onnx MATrack-$name-int8 "$RES"
 eval_all matrack $out/head/matrack_edge.int8.onnx MATrack-$name-int8head "$RES"
-table "$RES" | tee "$RES/table_$name.txt"
+table "$RES" $name | tee "$RES/table_$name.txt"
+python benchmarks/ship_check.py "$RES" --name $name --json "$RES/ship_check_$name.json"

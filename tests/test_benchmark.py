@@ -204,3 +204,50 @@ def test_choose_lost_search_refuses_mismatched_sets():
         choose({"a": {"1:1:0": 1.0}, "b": {"1:1:0": 1.0, "2:2:2": 1.0}}, "a", 1.0)
     with pytest.raises(ValueError, match="hold-still"):
         choose({"a": {"2:2:2": 1.0}}, "a", 1.0)
+
+
+def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float = 0.01, head: dict | None = None):
+    """Per-set report JSONs as ``matrack-rt report --against MATrack-edge-d3b-int8 --json`` writes them:
+    AUC in [0, 1] per set for the candidate int8 (its paired gap to the shipped file = the AUC difference,
+    standard error ``se``), its fp32, the shipped int8 and NanoTrack."""
+    def row(auc, paired=None):
+        return {"auc": auc, **({"paired": paired} if paired else {})}
+
+    def gap(a, s):
+        return {"against": "MATrack-edge-d3b-int8", "mean": a - s, "sem": se}
+
+    reports = {}
+    for s in cand:
+        reports[s] = {"MATrack-c-int8": row(cand[s], gap(cand[s], shipped[s])), "MATrack-c": row(fp32[s]),
+                      "MATrack-edge-d3b-int8": row(shipped[s]), "NanoTrackV2": row(peer[s], gap(peer[s], shipped[s]))}
+        if head:
+            reports[s]["MATrack-c-int8head"] = row(head[s], gap(head[s], shipped[s]))
+    return reports
+
+
+SETS = ("dev", "dev_r5", "dark_s0", "dark_s1", "dark_s2", "synth")
+_BASE = dict(zip(SETS, (0.58, 0.50, 0.48, 0.41, 0.44, 0.52)))
+_PEER = dict(zip(SETS, (0.56, 0.53, 0.44, 0.37, 0.44, 0.47)))
+
+
+@pytest.mark.parametrize("cand, ships, failing", [
+    ({**_BASE}, True, set()),                                             # equal everywhere: no worse
+    ({**_BASE, "dev": 0.565}, True, set()),                               # 1.5 below on dev/, within 2 SE (2.0)
+    ({**_BASE, "dev": 0.545}, False, {"i_floors", "ii_no_set_worse_beyond_noise", "iii_together_no_worse"}),
+    ({**_BASE, "dark_s0": 0.43}, False, {"i_floors", "ii_no_set_worse_beyond_noise"}),  # together -0.42: holds
+    ({**_BASE, "dev": 0.57, "dev_r5": 0.49, "synth": 0.51}, False, {"iii_together_no_worse"}),  # -0.75 together
+])
+def test_ship_check_rules(cand, ships, failing):
+    judge = _load_script("ship_check").judge
+    out = judge(_ship_reports(cand, cand, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["ships_on_accuracy"] is ships
+    assert {r for r, ok in out["rules"].items() if not ok} == failing
+
+
+def test_ship_check_picks_the_recipe_within_the_drift_bound():
+    judge = _load_script("ship_check").judge
+    fp32 = {**_BASE, "dev": 0.60}
+    out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER, head=fp32), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["recipe"] == "MATrack-c-int8head"  # dynamic drifts -2.0 on dev/, the head recipe 0
+    out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["recipe"] == "MATrack-c-int8" and out["rules"]["iv_drift_within_bound"] is False

@@ -1,0 +1,93 @@
+#!/usr/bin/env python
+"""Apply the session-10 ship rules (benchmarks/results/eval/ship_rule_session10.txt, rules 2-3 (i)-(iv)) to
+the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json``, each made with
+``--against`` the shipped int8 file). Speed (rule (v)) is a separate fps.py run.
+
+    python benchmarks/ship_check.py results/candidates --name d3n10 [--json out.json]
+
+Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8`` or ``-int8head``) it judged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+SHIPPED, PEER = "MATrack-edge-d3b-int8", "NanoTrackV2"
+DEV_FLOOR, DRIFT_BOUND, SE_FACTOR, TOGETHER_FLOOR = 0.55, 0.01, 2.0, -0.005
+
+
+def drift(reports: dict, int8: str, fp32: str) -> dict[str, float]:
+    """int8 minus fp32 AUC on dev/ OPE and synthetic (issue 10's drift)."""
+    return {s: reports[s][int8]["auc"] - reports[s][fp32]["auc"] for s in ("dev", "synth")}
+
+
+def pick_recipe(reports: dict, fp32: str) -> str:
+    """Rule 2: the recipe whose |drift| is within the bound on both sets, dynamic first; else the one
+    with the smaller largest |drift|."""
+    recipes = [f"{fp32}-int8", f"{fp32}-int8head"]
+    worst = {r: max(abs(v) for v in drift(reports, r, fp32).values()) for r in recipes if r in reports["dev"]}
+    within = [r for r in worst if worst[r] <= DRIFT_BOUND]
+    return within[0] if within else min(worst, key=worst.get)
+
+
+def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str]) -> dict:
+    """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets (the first
+    takes darkened seed 0's place) and synth. Returns each rule's figures and verdict."""
+    cand = pick_recipe(reports, fp32)
+    auc = {s: reports[s][cand]["auc"] for s in reports}
+    peer = {s: reports[s][PEER]["auc"] for s in reports}
+    paired = {s: reports[s][cand]["paired"] for s in reports}
+    if any(p["against"] != SHIPPED for p in paired.values()):
+        raise ValueError(f"every report must be made with --against {SHIPPED}")
+    dark_mean = sum(auc[s] for s in dark_sets) / len(dark_sets)
+    peer_dark_mean = sum(peer[s] for s in dark_sets) / len(dark_sets)
+    floors = {"dev": auc["dev"] >= DEV_FLOOR, dark_sets[0]: auc[dark_sets[0]] >= peer[dark_sets[0]],
+              "dark_mean": dark_mean >= peer_dark_mean}
+    beyond_noise = {s: p["mean"] > -SE_FACTOR * p["sem"] for s, p in paired.items()}
+    dark_gap = sum(paired[s]["mean"] for s in dark_sets) / len(dark_sets)
+    together = (paired["dev"]["mean"] + paired["dev_r5"]["mean"] + dark_gap + paired["synth"]["mean"]) / 4
+    d = drift(reports, cand, fp32)
+    rules = {"i_floors": all(floors.values()), "ii_no_set_worse_beyond_noise": all(beyond_noise.values()),
+             "iii_together_no_worse": together >= TOGETHER_FLOOR,
+             "iv_drift_within_bound": all(abs(v) <= DRIFT_BOUND for v in d.values())}
+    return {"recipe": cand, "auc": auc, "peer_auc": peer, "dark_mean": dark_mean, "peer_dark_mean": peer_dark_mean,
+            "floors": floors, "paired": paired, "beyond_noise": beyond_noise, "together": together,
+            "drift": d, "rules": rules, "ships_on_accuracy": all(rules.values())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", help="the RESULTS folder of candidate.sh")
+    ap.add_argument("--name", required=True, help="the NAME given to candidate.sh")
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    res = Path(args.results)
+    files = sorted(res.glob(f"report_{args.name}_*.json"))
+    reports = {f.stem.removeprefix(f"report_{args.name}_"): json.loads(f.read_text()) for f in files}
+    dark_sets = sorted(s for s in reports if s.startswith("dark_s"))
+    missing = {"dev", "dev_r5", "synth"} - set(reports)
+    if missing or not dark_sets:
+        ap.error(f"{res}: missing report_{args.name}_<set>.json for {sorted(missing) or 'the darkened sets'}")
+    try:
+        out = judge(reports, f"MATrack-{args.name}", dark_sets)
+    except (KeyError, ValueError) as exc:
+        ap.error(f"{res}: {exc}")
+    print(f"recipe {out['recipe']}  (drift dev {100 * out['drift']['dev']:+.1f}, synth {100 * out['drift']['synth']:+.1f})")
+    for s, p in out["paired"].items():
+        print(f"{s:8s} AUC {100 * out['auc'][s]:5.1f} (NanoTrack {100 * out['peer_auc'][s]:5.1f})  vs shipped "
+              f"{100 * p['mean']:+5.1f} ± {100 * p['sem']:.1f}  {'ok' if out['beyond_noise'][s] else 'WORSE'}")
+    print(f"dark mean {100 * out['dark_mean']:.1f} (NanoTrack {100 * out['peer_dark_mean']:.1f}); "
+          f"together {100 * out['together']:+.2f}")
+    for rule, ok in out["rules"].items():
+        print(f"{rule}: {'holds' if ok else 'FAILS'}")
+    print(f"ships on accuracy: {out['ships_on_accuracy']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
