@@ -79,3 +79,57 @@ def test_backends_check_the_pair(kind, micro_export, edge_export, tmp_path):
         make_backend(kind, tmp_path / "missing.onnx")
     with pytest.raises(ConfigError, match="unknown backend"):
         make_backend("tensorrt", g1)
+
+
+@pytest.mark.parametrize("engine, cls, precision", [
+    ("onnxruntime", OnnxModel, None),
+    ("opencv", OpenCVDnnBackend, "f32"),
+    pytest.param("openvino-f32", OpenVINOBackend, "f32",
+                 marks=pytest.mark.skipif(not openvino_available(), reason="openvino not installed")),
+    pytest.param("openvino-bf16", OpenVINOBackend, "bf16",
+                 marks=pytest.mark.skipif(not openvino_available(), reason="openvino not installed")),
+])
+def test_engine_model_builds_the_named_engine(engine, cls, precision, micro_export):
+    from matrack_rt.backends import engine_model
+
+    _, g1 = micro_export
+    model = engine_model(engine, g1, threads=1)
+    assert isinstance(model, cls)
+    assert getattr(model, "precision", None) == precision
+    assert Tracker(model).model is model
+
+
+def test_engine_model_refuses_an_unknown_engine(micro_export):
+    from matrack_rt.backends import ENGINES, engine_model
+
+    with pytest.raises(ConfigError, match="unknown engine 'openvino'") as exc:
+        engine_model("openvino", micro_export[1])  # the precision must be named
+    assert all(e in str(exc.value) for e in ENGINES)
+
+
+@pytest.mark.skipif(not openvino_available(), reason="openvino not installed")
+def test_eval_engine_openvino_f32_writes_the_boxes_onnxruntime_writes(micro_export, tmp_path, capsys):
+    from matrack_rt.cli import main
+    from matrack_rt.eval.datasets import read_boxes
+    from matrack_rt.synth import write_dataset
+
+    _, g1 = micro_export
+    root, results = tmp_path / "night", tmp_path / "results"
+    names = write_dataset(root, 2, 10, cfg=SceneConfig(width=160, height=120, backgrounds="procedural"))
+    for engine in ("onnxruntime", "openvino-f32"):
+        assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--model", str(g1), "--name", engine,
+                     "--engine", engine, "--results", str(results), "--quiet"]) == 0
+    for n in names:
+        a, b = (read_boxes(results / "synthetic" / e / f"{n}.txt") for e in ("onnxruntime", "openvino-f32"))
+        np.testing.assert_allclose(a, b, atol=0.05)
+
+
+@pytest.mark.parametrize("kind, engine, message", [
+    ("nano", "openvino-f32", "matrack tracker only"),
+    ("matrack", "tensorrt", "unknown engine"),
+])
+def test_tracker_spec_checks_the_engine(kind, engine, message):
+    from matrack_rt.eval.trackers import TrackerSpec
+
+    with pytest.raises(ConfigError, match=message):
+        TrackerSpec(kind, "somewhere", engine=engine)

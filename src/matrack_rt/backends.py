@@ -26,6 +26,8 @@ from .graph_io import (
 from .session import ModelMetadata, read_metadata
 
 BACKENDS = ("onnxruntime", "openvino", "opencv")
+# what `--engine` names on the command line: OpenVINO with its precision spelled out, never its default
+ENGINES = ("onnxruntime", "openvino-f32", "openvino-bf16", "opencv")
 
 
 def _pair_metadata(path: Path, ntc_path: Path) -> ModelMetadata:
@@ -134,3 +136,23 @@ def make_backend(kind: str, path, **options):
     if kind == "opencv":
         return OpenCVDnnBackend(path, **options)
     raise ConfigError(f"unknown backend {kind!r}; expected one of {BACKENDS}")
+
+
+def engine_model(engine: str, model=None, threads: int | None = None):
+    """The graph pair of ``model`` on ``engine`` (one of :data:`ENGINES`), ready for ``Tracker(...)``.
+
+    With no ``model``, onnxruntime loads the shipped default (the dynamic-int8 graph, an onnxruntime
+    recipe) and the other engines the shipped fp32 graph beside it. ``threads``: graph-1 threads
+    (onnxruntime: None = the model's default; OpenVINO: None = 1; OpenCV: its own pool)."""
+    if engine not in ENGINES:
+        raise ConfigError(f"unknown engine {engine!r}; expected one of {ENGINES}")
+    if model is None:
+        from .tracker import default_model_path
+
+        default = default_model_path()
+        model = default if engine == "onnxruntime" else default.with_name("matrack_edge.onnx")
+    if engine == "onnxruntime":
+        return make_backend("onnxruntime", model, threads=threads)
+    if engine == "opencv":
+        return OpenCVDnnBackend(model, threads=threads)
+    return OpenVINOBackend(model, precision=engine.removeprefix("openvino-"), threads=threads or 1)

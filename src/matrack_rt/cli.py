@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .backends import ENGINES
 from .errors import MATrackError
 
 
@@ -55,6 +56,7 @@ class FrameList:
 
 
 def cmd_track(args) -> int:
+    from .backends import engine_model
     from .track_loop import check_writable, run_track
     from .tracker import Tracker
     from .video import SourceError, open_source
@@ -65,7 +67,7 @@ def cmd_track(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None:  # refuse an unwritable output before opening streams or models
         check_writable(out)
-    tracker = Tracker(args.model, intra_op_threads=args.threads)
+    tracker = Tracker(engine_model(args.engine, args.model, args.threads))
     try:
         src = open_source(args.source, True if args.live else None, reconnect_attempts=args.reconnect)
     except SourceError as exc:
@@ -100,7 +102,7 @@ def cmd_eval(args) -> int:
     from .eval.runner import format_table, report, run_dataset
     from .eval.trackers import TrackerSpec
 
-    spec = TrackerSpec(args.tracker, args.model, args.name)
+    spec = TrackerSpec(args.tracker, args.model, args.name, engine=args.engine)
     out = run_dataset(spec, args.dataset, args.root, args.results, args.sequences, args.workers, not args.quiet,
                       args.restarts)
     table = report(args.results, args.dataset, args.root, args.sequences, [out.name], args.restarts)
@@ -154,6 +156,7 @@ def cmd_darken(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from .backends import engine_model
     from .eval.metrics import ope_scores
     from .synth import EVAL_SEED_BASE, SceneConfig, make_sequence
     from .track_loop import run_track
@@ -163,7 +166,7 @@ def cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # Procedural backgrounds: the demo needs only the runtime install.
     seq = make_sequence(EVAL_SEED_BASE + args.seed, args.frames, SceneConfig(backgrounds="procedural"))
-    tracker = Tracker(args.model, intra_op_threads=args.threads)
+    tracker = Tracker(engine_model(args.engine, args.model, args.threads))
     summary = run_track(tracker, FrameList(seq.frames), seq.boxes[0], out / "boxes.txt", out / "demo.mp4",
                         not args.quiet)
     scores = ope_scores(np.array(summary.boxes), seq.boxes)
@@ -223,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--seed", type=int, default=0, help="offset into the evaluation seeds")
+    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
+                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
+                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
     p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
@@ -237,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", help="write an annotated video here (.mp4)")
     p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--live", action="store_true", help="latest-frame policy for any source (default for URLs and cameras)")
+    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
+                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
+                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
     p.add_argument("--reconnect", type=int, default=5, help="live sources: reconnect attempts before giving up")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--mavlink", help="pymavlink connection string, e.g. udpout:127.0.0.1:14550 (needs matrack-rt[mavlink])")
@@ -256,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", default="matrack", help="matrack, static, mil, nano, vit")
     p.add_argument("--model", help="model file(s) of the tracker (matrack: graph-1 .onnx; nano: folder)")
     p.add_argument("--name", help="name of the result folder (default from the tracker)")
+    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
+                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
+                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
     p.add_argument("--sequences", nargs="*", help="only these sequences")
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--results", default="results", help="results folder")

@@ -9,6 +9,8 @@ With ``restarts`` K > 1 (temporal robustness, ``datasets.restart_segments``) the
 
 from __future__ import annotations
 
+import dataclasses
+
 import multiprocessing
 import os
 import time
@@ -88,7 +90,7 @@ def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str 
                 bar.update()
     else:
         threads = max(1, (os.cpu_count() or 1) // workers)
-        spec_w = TrackerSpec(spec.kind, spec.model, spec.name, threads if spec.kind == "matrack" else 0)
+        spec_w = dataclasses.replace(spec, threads=threads if spec.kind == "matrack" else 0)
         # spawn, not fork: a forked child inherits onnxruntime/torch thread pools mid-state and can
         # deadlock (seen in CI after the parent had run sessions)
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:

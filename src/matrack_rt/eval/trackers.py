@@ -28,10 +28,17 @@ class TrackerSpec:
     model: str | None = None
     name: str | None = None
     threads: int | None = None  # graph-1 threads (None: the model's default)
+    engine: str = "onnxruntime"  # matrack only: one of backends.ENGINES
 
     def __post_init__(self) -> None:
+        from ..backends import ENGINES
+
         if self.kind not in TRACKER_KINDS:
             raise ConfigError(f"unknown tracker {self.kind!r}; expected one of {TRACKER_KINDS}")
+        if self.engine not in ENGINES:
+            raise ConfigError(f"unknown engine {self.engine!r}; expected one of {ENGINES}")
+        if self.engine != "onnxruntime" and self.kind != "matrack":
+            raise ConfigError(f"--engine applies to the matrack tracker only, not {self.kind!r}")
         if self.kind in ("nano", "vit") and not self.model:
             raise ConfigError(f"tracker {self.kind!r} needs its model files (--model)")
 
@@ -46,9 +53,10 @@ class TrackerSpec:
 
     def build(self):
         if self.kind == "matrack":
+            from ..backends import engine_model
             from ..tracker import Tracker
 
-            return Tracker(self.model, intra_op_threads=self.threads)
+            return Tracker(engine_model(self.engine, self.model, self.threads))
         if self.kind == "static":
             return FirstBoxTracker()
         return OpenCVTracker(self)
