@@ -11,8 +11,10 @@
 #
 # Needs data/dev_night{,_s1,_s2}, data/synth_night_val and data/synth_night_eval (models/build_default.sh
 # writes them). DARK_SEEDS (default "0 1 2": data/dev_night, data/dev_night_sN) and SYNTH_EVAL (default
-# data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen. Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then
-# deterministic, whatever else the machine is doing (only the FPS column depends on the load).
+# data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen.
+# Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
+# whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
+# runs: copy this file before running it if you may edit it meanwhile.
 set -euo pipefail
 dev=../shared/data/real/dev
 shipped=MATrack-edge-d3b-int8

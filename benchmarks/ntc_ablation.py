@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("model", help="graph-1 .onnx (graph 2 beside it)")
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--root", required=True)
-    ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on)")
+    ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on); "
+                                              "a single value is used as it is")
     ap.add_argument("--lost-searches", help="lost-target searches to sweep next, comma-separated "
                                             "growth:max_scale:delay (1:1:0 = hold still)")
     ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
@@ -103,10 +104,13 @@ def main(argv: list[str] | None = None) -> int:
                  "sequences": len(seqs), "restarts": args.restarts}
     options: dict = {}  # Tracker options shared by every arm
     if args.lost_thresholds:
-        sweep = {thr: run_arm(model, seqs, frames, args.restarts, lost_threshold=thr)["auc"]
-                 for thr in (float(v) for v in args.lost_thresholds.split(","))}
-        res["lost_threshold_sweep"] = {str(k): v for k, v in sweep.items()}
-        options["lost_threshold"] = max(sweep, key=lambda k: (sweep[k], -k))
+        thresholds = [float(v) for v in args.lost_thresholds.split(",")]
+        if len(thresholds) == 1:  # nothing to choose between: set it, no tracking pass
+            options["lost_threshold"] = thresholds[0]
+        else:
+            sweep = {thr: run_arm(model, seqs, frames, args.restarts, lost_threshold=thr)["auc"] for thr in thresholds}
+            res["lost_threshold_sweep"] = {str(k): v for k, v in sweep.items()}
+            options["lost_threshold"] = max(sweep, key=lambda k: (sweep[k], -k))
         res["lost_threshold"] = options["lost_threshold"]
     if searches:
         sweep = {ls: run_arm(model, seqs, frames, args.restarts, lost_search=ls, **options)["auc"] for ls in searches}

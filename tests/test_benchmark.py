@@ -251,3 +251,10 @@ def test_ship_check_picks_the_recipe_within_the_drift_bound():
     assert out["recipe"] == "MATrack-c-int8head"  # dynamic drifts -2.0 on dev/, the head recipe 0
     out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
     assert out["recipe"] == "MATrack-c-int8" and out["rules"]["iv_drift_within_bound"] is False
+
+
+def test_ntc_ablation_single_threshold_is_set_not_swept(micro_export, tmp_path):
+    rep, _ = _ntc_ablation(micro_export, tmp_path, 10, 1_000_330, "--lost-thresholds", "0.3",
+                           "--lost-searches", "1:1:0", "--sweep-only")
+    assert rep["lost_threshold"] == 0.3 and "lost_threshold_sweep" not in rep
+    assert set(rep["lost_search_sweep"]) == {"1:1:0"}

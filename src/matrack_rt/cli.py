@@ -217,6 +217,12 @@ def cmd_fetch_data(args) -> int:
     return 0
 
 
+def _add_engine(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
+                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
+                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="matrack-rt", description="MATrack nighttime UAV tracker runtime")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -226,9 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--seed", type=int, default=0, help="offset into the evaluation seeds")
-    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
-                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
-                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
+    _add_engine(p)
     p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_demo)
@@ -243,9 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--video", help="write an annotated video here (.mp4)")
     p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--live", action="store_true", help="latest-frame policy for any source (default for URLs and cameras)")
-    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
-                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
-                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
+    _add_engine(p)
     p.add_argument("--reconnect", type=int, default=5, help="live sources: reconnect attempts before giving up")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--mavlink", help="pymavlink connection string, e.g. udpout:127.0.0.1:14550 (needs matrack-rt[mavlink])")
@@ -265,9 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracker", default="matrack", help="matrack, static, mil, nano, vit")
     p.add_argument("--model", help="model file(s) of the tracker (matrack: graph-1 .onnx; nano: folder)")
     p.add_argument("--name", help="name of the result folder (default from the tracker)")
-    p.add_argument("--engine", default="onnxruntime", choices=ENGINES,
-                   help="engine for the two graphs (default onnxruntime; openvino-* need matrack-rt[openvino], "
-                        "bf16 is fast on CPUs with AMX but not exact; without --model they load the fp32 graph)")
+    _add_engine(p)
     p.add_argument("--sequences", nargs="*", help="only these sequences")
     p.add_argument("--workers", type=int, default=1, help="parallel processes")
     p.add_argument("--results", default="results", help="results folder")

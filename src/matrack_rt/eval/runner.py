@@ -10,7 +10,6 @@ With ``restarts`` K > 1 (temporal robustness, ``datasets.restart_segments``) the
 from __future__ import annotations
 
 import dataclasses
-
 import multiprocessing
 import os
 import time
