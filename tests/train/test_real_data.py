@@ -178,6 +178,21 @@ def test_synthetic_source_rejects_a_bad_look_alike_probability(probability):
         build_source("synthetic", look_alike_probability=probability)
 
 
+@pytest.mark.parametrize("near", [(1.5, 1.0), (-0.5, 1.0), (1.0,), "close", (True, 2.0)])
+def test_synthetic_source_rejects_a_bad_look_alike_distance(near):
+    with pytest.raises(DatasetError, match="look_alike_near"):
+        build_source("synthetic", look_alike_probability=0.5, look_alike_near=near)
+
+
+def test_synthetic_source_places_the_look_alike_at_the_configured_distance(monkeypatch):
+    import matrack_rt.train.sources as sources
+
+    seen = []
+    monkeypatch.setattr(sources, "place_look_alike_beside", lambda scene, rng, near: seen.append(near))
+    build_source("synthetic", look_alike_probability=1.0, look_alike_near=[0.5, 1.5]).sample(np.random.default_rng(0))
+    assert seen == [(0.5, 1.5)]
+
+
 def test_synthetic_source_with_look_alikes_gives_three_views():
     src = build_source("synthetic", look_alike_probability=1.0)
     views = src.sample(np.random.default_rng(3))

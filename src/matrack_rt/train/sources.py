@@ -47,15 +47,23 @@ def place_look_alike_beside(scene: Scene, rng: np.random.Generator, near: tuple[
 
 class SyntheticSource:
     """Three frames of one synthetic night scene (train seeds only), gaps of up to ``max_gap``; with
-    ``look_alike_probability`` a look-alike starts beside the target (:func:`place_look_alike_beside`)."""
+    ``look_alike_probability`` a look-alike starts beside the target (:func:`place_look_alike_beside`),
+    ``look_alike_near`` target sides away (centre to centre; below 1 the two overlap)."""
 
     def __init__(self, width: int = 320, height: int = 240, max_gap: int = 30,
-                 look_alike_probability: float = 0.0) -> None:
+                 look_alike_probability: float = 0.0,
+                 look_alike_near: tuple[float, float] | list[float] = (1.0, 2.5)) -> None:
         if not 0.0 <= look_alike_probability <= 1.0:
             raise DatasetError(f"look_alike_probability must be in [0, 1], got {look_alike_probability}")
+        near = tuple(look_alike_near) if isinstance(look_alike_near, (tuple, list)) else ()
+        if (len(near) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in near)
+                or not 0.0 <= near[0] <= near[1]):
+            raise DatasetError(f"look_alike_near must be [low, high] target sides with 0 <= low <= high, "
+                               f"got {look_alike_near!r}")
         self.cfg = SceneConfig(width=width, height=height, min_target=6, max_target=56)
         self.max_gap = max_gap
         self.look_alike_probability = look_alike_probability
+        self.look_alike_near = (float(near[0]), float(near[1]))
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         seed = int(rng.integers(TRAIN_SEEDS.start, TRAIN_SEEDS.stop))
@@ -76,7 +84,7 @@ class SyntheticSource:
                     scene.occluders = []
             views.append((frame, box, bool(vis > 0.3 and np.isfinite(box).all())))
             if k == 0 and look_alike:  # after the static template, whose loop may re-centre the target
-                place_look_alike_beside(scene, rng)
+                place_look_alike_beside(scene, rng, self.look_alike_near)
         return views
 
 
