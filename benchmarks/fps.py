@@ -561,6 +561,21 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("ours", {"variant": "bf16" if kind == "openvino-bf16" else "fp32", "model": model.name, "provider": kind,
                       "threads": 1, "resolved_threads": 1, "spin": True, "precision": getattr(be, "precision", "f32")},
                      TrackerRow(be, frames, box, args.warmup), args.frames))
+    # Tracker() on a machine whose calibration chose another engine (`matrack-rt calibrate --engines`):
+    # that engine is what a user gets, so it is the default row
+    calibrated_row = None
+    if None in threads:
+        from matrack_rt.backends import engine_label, engine_model
+        from matrack_rt.calibrate import calibrated_engine
+
+        default_file = args.model or default_model_path()
+        choice = calibrated_engine(default_file, OnnxModel(default_file).metadata.model_id)
+        if choice:
+            be = engine_model(None, default_file)
+            calibrated_row = {"variant": "calibrated", "model": choice[2].name, "provider": choice[0], "threads": "default",
+                              "resolved_threads": choice[1], "spin": True, "precision": getattr(be, "precision", "?"),
+                              "engine": engine_label(be)}
+            rows.append(("ours", calibrated_row, TrackerRow(be, frames, box, args.warmup), args.frames))
     if not args.no_torch:
         try:
             backend = torch_backend_for(OnnxModel(model, providers=["CPUExecutionProvider"]).metadata)
@@ -616,8 +631,8 @@ def main(argv: list[str] | None = None) -> int:
     ours = [r for r in report["results"] if not r["variant"].startswith("base:")]
     best, base_best = best_of(ours), best_of([r for r in report["results"] if r["variant"].startswith("base:")])
     # what Tracker() gets: the default model file's variant, default threads, spin on
-    default = next((r for r in ours if r["variant"] == default_variant and r["threads"] == "default"
-                    and r.get("spin", True) and "fps" in r), None)
+    default = next((r for r in ours if r["variant"] == ("calibrated" if calibrated_row else default_variant)
+                    and r["threads"] == "default" and r.get("spin", True) and "fps" in r), None)
     if best:
         pick = lambda r: {k: r[k] for k in ("variant", "model", "threads", "resolved_threads", "spin", "fps", "p50_ms")}  # noqa: E731
         summary = {"best": pick(best), "tracker_default": pick(default) if default else None}

@@ -1,13 +1,18 @@
 """OpenVINO and OpenCV DNN run the same two graphs as onnxruntime: outputs within 1e-3 on fresh
 random crops, and the same boxes over a 100-frame sequence."""
 
+import json
+import os
+import re
+import shutil
+
 import numpy as np
 import pytest
 
 from matrack_rt import ModelFileError, ModelMismatchError, OnnxModel, Tracker
-from matrack_rt.backends import OpenCVDnnBackend, OpenVINOBackend, make_backend
+from matrack_rt.backends import OpenCVDnnBackend, OpenVINOBackend, engine_label, engine_model, make_backend
 from matrack_rt.errors import ConfigError
-from matrack_rt.graph_io import GRAPH1_OUTPUTS
+from matrack_rt.graph_io import GRAPH1_OUTPUTS, ntc_path_for
 from matrack_rt.session import encode_templates
 from matrack_rt.synth import SceneConfig, make_sequence
 
@@ -133,3 +138,126 @@ def test_tracker_spec_checks_the_engine(kind, engine, message):
 
     with pytest.raises(ConfigError, match=message):
         TrackerSpec(kind, "somewhere", engine=engine)
+
+
+# --- engines chosen by calibration (matrack-rt calibrate --engines) ----------------------------------
+
+OK_CHECK = {"dev": {"drift": -0.9}, "synthetic": {"drift": 1.0}}
+
+
+@pytest.mark.parametrize("check, reason", [
+    (OK_CHECK, None),  # the bound is inclusive
+    ({"dev": {"drift": 0.0}, "synthetic": {"drift": 0.0}, "extra": {"drift": 9.0}}, None),  # only CHECK_SETS count
+    (None, "no AUC drift check for openvino-bf16"),
+    ({"dev": {"drift": 0.5}}, "no synthetic drift"),
+    ({"dev": {"drift": "0.1"}, "synthetic": {"drift": 0.0}}, "no dev drift"),
+    ({"dev": {"drift": True}, "synthetic": {"drift": 0.0}}, "no dev drift"),
+    ({"dev": 0.3, "synthetic": {"drift": 0.0}}, "no dev drift"),
+    ({"dev": {"drift": 1.01}, "synthetic": {"drift": 0.0}}, r"drifts \+1.01 AUC points on dev"),
+    ({"dev": {"drift": 0.2}, "synthetic": {"drift": -1.5}}, r"drifts -1.50 AUC points on synthetic"),
+])
+def test_engine_check_failure(check, reason):
+    from matrack_rt.calibrate import engine_check_failure
+
+    got = engine_check_failure("openvino-bf16", check)
+    if reason is None:
+        assert got is None
+    else:
+        assert got is not None and re.search(reason, got), got
+
+
+@pytest.mark.parametrize("name, fp32", [
+    ("m.onnx", "m.onnx"), ("m.int8.onnx", "m.onnx"), ("m.int8s.onnx", "m.onnx"), ("m.int8h.onnx", "m.onnx"),
+    ("m.fp16.onnx", "m.onnx"), ("m.int8.x.onnx", "m.int8.x.onnx"),
+])
+def test_fp32_graph_of_and_checks_path(name, fp32, tmp_path):
+    from matrack_rt.calibrate import engine_checks_path, fp32_graph_of
+
+    assert fp32_graph_of(tmp_path / name) == tmp_path / fp32
+    assert engine_checks_path(tmp_path / name) == tmp_path / (fp32[: -len(".onnx")] + ".engines.json")
+
+
+def _pair_copy(micro_export, tmp_path, name="m.onnx"):
+    _, g1 = micro_export
+    model = tmp_path / name
+    shutil.copy(g1, model)
+    shutil.copy(ntc_path_for(str(g1)), ntc_path_for(str(model)))
+    return model, OnnxModel(model).metadata.model_id
+
+
+def test_engine_checks_are_read_only_for_their_model(micro_export, tmp_path):
+    from matrack_rt.calibrate import engine_checks_path, read_engine_checks
+
+    model, model_id = _pair_copy(micro_export, tmp_path)
+    path = engine_checks_path(model)
+    assert read_engine_checks(model, model_id) == {}  # no file
+    path.write_text(json.dumps({"model_id": model_id, "engines": {"openvino-f32": OK_CHECK}}))
+    assert read_engine_checks(model, model_id) == {"openvino-f32": OK_CHECK}
+    assert read_engine_checks(model, "another-model") == {}
+    path.write_text("{ not json")
+    assert read_engine_checks(model, model_id) == {}
+
+
+def test_calibrate_refuses_an_engine_without_a_passing_check(micro_export, tmp_path):
+    from matrack_rt.calibrate import calibrate, calibration_path, engine_checks_path
+    from matrack_rt.cli import main
+
+    model, model_id = _pair_copy(micro_export, tmp_path)
+    with pytest.raises(ConfigError, match=r"openvino-bf16 may not compete .* no AUC drift check"):
+        calibrate(model, frames=5, engines=["openvino-bf16"])
+    engine_checks_path(model).write_text(json.dumps(
+        {"model_id": model_id, "engines": {"openvino-bf16": {"dev": {"drift": -2.0}, "synthetic": {"drift": 0.0}}}}))
+    with pytest.raises(ConfigError, match=r"drifts -2.00 AUC points on dev"):
+        calibrate(model, frames=5, engines=["openvino-bf16"])
+    with pytest.raises(ConfigError, match="unknown engine"):
+        calibrate(model, frames=5, engines=["openvino"])
+    assert not calibration_path(model).exists()  # refused before anything was measured or written
+    assert main(["calibrate", str(model), "--frames", "5", "--engines", "openvino-bf16"]) == 2
+
+
+@pytest.mark.skipif(not openvino_available(), reason="openvino not installed")
+def test_calibrate_lets_a_checked_engine_compete(micro_export, tmp_path):
+    from matrack_rt.calibrate import calibrate, engine_checks_path
+
+    model, model_id = _pair_copy(micro_export, tmp_path, "m.int8.onnx")  # the engine runs the fp32 name
+    _pair_copy(micro_export, tmp_path, "m.onnx")
+    engine_checks_path(model).write_text(json.dumps({"model_id": model_id, "engines": {"openvino-f32": OK_CHECK}}))
+    rec = calibrate(model, frames=5, engines=["openvino-f32"])
+    n = min(os.cpu_count() or 1, 4)
+    assert [k for k in rec["fps"] if k.startswith("openvino-f32@")] == [f"openvino-f32@{t}" for t in range(1, n + 1)]
+    ort_best = max(v for k, v in rec["fps"].items() if "@" not in k)
+    ov_best = max(v for k, v in rec["fps"].items() if "@" in k)
+    if rec["engine"] == "openvino-f32":
+        assert rec["engine_model"] == "m.onnx" and rec["engine_threads"] in range(1, n + 1) and ov_best >= ort_best
+    else:
+        assert rec["engine"] == "onnxruntime" and ov_best <= ort_best
+
+
+@pytest.mark.skipif(not openvino_available(), reason="openvino not installed")
+def test_engine_model_runs_the_calibrated_engine_or_falls_back(micro_export, tmp_path, monkeypatch):
+    import matrack_rt.backends as backends
+    from matrack_rt.calibrate import calibration_path
+
+    model, model_id = _pair_copy(micro_export, tmp_path, "m.int8.onnx")
+    _pair_copy(micro_export, tmp_path, "m.onnx")
+    record = {"model_id": model_id, "cpu_count": os.cpu_count(), "intra_op_threads": 1, "spin": True,
+              "engine": "openvino-f32", "engine_threads": 2, "engine_model": "m.onnx"}
+    calibration_path(model).write_text(json.dumps(record))
+    be = engine_model(None, model)
+    assert isinstance(be, OpenVINOBackend) and (be.precision, be.threads, be.path.name) == ("f32", 2, "m.onnx")
+    assert engine_label(be) == "openvino f32, 2 threads"
+    assert isinstance(engine_model("onnxruntime", model), OnnxModel)  # a named engine wins
+    assert engine_model(None, model, threads=1).threads == 1  # so does a thread count
+    for broken in ({"engine": "openvino-fp64"}, {"engine_threads": 0}, {"engine_model": "../m.onnx"},
+                   {"model_id": "another-model"}):
+        calibration_path(model).write_text(json.dumps({**record, **broken}))
+        assert isinstance(engine_model(None, model), OnnxModel), broken
+    calibration_path(model).write_text(json.dumps(record))
+
+    def no_openvino(*a, **k):
+        raise ModelFileError("the OpenVINO backend needs openvino")
+
+    monkeypatch.setattr(backends, "OpenVINOBackend", no_openvino)
+    with pytest.warns(RuntimeWarning, match="chose openvino-f32, which cannot run here"):
+        be = engine_model(None, model)
+    assert isinstance(be, OnnxModel) and engine_label(be).startswith("onnxruntime ")

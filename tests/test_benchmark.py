@@ -258,3 +258,46 @@ def test_ntc_ablation_single_threshold_is_set_not_swept(micro_export, tmp_path):
                            "--lost-searches", "1:1:0", "--sweep-only")
     assert rep["lost_threshold"] == 0.3 and "lost_threshold_sweep" not in rep
     assert set(rep["lost_search_sweep"]) == {"1:1:0"}
+
+
+def test_fps_default_row_is_the_calibrated_engine(micro_export, tmp_path):
+    pytest.importorskip("openvino")
+    import os
+    import shutil
+
+    from matrack_rt import OnnxModel
+    from matrack_rt.calibrate import calibration_path
+    from matrack_rt.graph_io import ntc_path_for
+
+    _, g1 = micro_export
+    model = tmp_path / "m.onnx"
+    shutil.copy(g1, model)
+    shutil.copy(ntc_path_for(str(g1)), ntc_path_for(str(model)))
+    calibration_path(model).write_text(json.dumps({
+        "model_id": OnnxModel(model).metadata.model_id, "cpu_count": os.cpu_count(), "intra_op_threads": 1,
+        "spin": True, "engine": "openvino-f32", "engine_threads": 1, "engine_model": "m.onnx"}))
+    out = tmp_path / "fps.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), "--model", str(model), "--frames", "8",
+                        "--warmup", "2", "--rounds", "2", "--threads", "default,1", "--no-torch", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rep = json.loads(out.read_text())
+    default = rep["summary"]["tracker_default"]
+    assert default["variant"] == "calibrated" and default["model"] == "m.onnx"
+    row = next(x for x in rep["results"] if x["variant"] == "calibrated")
+    assert row["provider"] == "openvino-f32" and row["engine"] == "openvino f32, 1 thread" and row["fps"] > 0
+
+
+@pytest.mark.parametrize("reference, engine, drift", [
+    ({"dev": 59.1, "synthetic": 51.9}, {"dev": 58.2, "synthetic": 50.9}, {"dev": -0.9, "synthetic": -1.0}),
+    ({"dev": 50.0, "synthetic": 50.0}, {"dev": 51.004, "synthetic": 49.996}, {"dev": 1.0, "synthetic": -0.0}),
+])
+def test_engine_drift_record(reference, engine, drift):
+    from matrack_rt.calibrate import engine_check_failure
+
+    rec = _load_script("engine_drift").drift_record("id1", reference, {"openvino-bf16": engine}, "cmd")
+    assert rec["model_id"] == "id1" and rec["bound"] == 1.0 and rec["command"] == "cmd"
+    got = rec["engines"]["openvino-bf16"]
+    assert {s: v["drift"] for s, v in got.items()} == pytest.approx(drift)
+    assert got["dev"]["reference_auc"] == round(reference["dev"], 2)
+    assert engine_check_failure("openvino-bf16", got) is None  # what calibrate reads back

@@ -68,6 +68,7 @@ class OpenCVDnnBackend:
         if threads:
             cv2.setNumThreads(threads)  # OpenCV's pool is process-wide
         self.precision = "f32"
+        self.threads = threads  # None: OpenCV's own pool
 
     def run_graph1(self, template_tokens, search) -> dict[str, np.ndarray]:
         for name, value in zip(GRAPH1_INPUTS, (template_tokens, search)):
@@ -99,6 +100,7 @@ class OpenVINOBackend:
         self.path, self.ntc_path = _paths(path, ntc_path)
         self.metadata = _pair_metadata(self.path, self.ntc_path)
         self.precision = precision
+        self.threads = threads
         config = {"INFERENCE_PRECISION_HINT": precision}
         if threads:
             config["INFERENCE_NUM_THREADS"] = int(threads)
@@ -138,21 +140,52 @@ def make_backend(kind: str, path, **options):
     raise ConfigError(f"unknown backend {kind!r}; expected one of {BACKENDS}")
 
 
-def engine_model(engine: str, model=None, threads: int | None = None):
+def engine_model(engine: str | None, model=None, threads: int | None = None):
     """The graph pair of ``model`` on ``engine`` (one of :data:`ENGINES`), ready for ``Tracker(...)``.
 
     With no ``model``, onnxruntime loads the shipped default (the dynamic-int8 graph, an onnxruntime
     recipe) and the other engines the shipped fp32 graph beside it. ``threads``: graph-1 threads
-    (onnxruntime: None = the model's default; OpenVINO: None = 1; OpenCV: its own pool)."""
-    if engine not in ENGINES:
+    (onnxruntime: None = the model's default; OpenVINO: None = 1; OpenCV: its own pool).
+
+    ``engine=None``: the engine this machine's calibration chose for ``model``
+    (``matrack-rt calibrate --engines ...``, see :mod:`matrack_rt.calibrate`), else onnxruntime. A
+    calibrated engine that cannot load here (say OpenVINO was uninstalled since) is reported with a
+    warning and onnxruntime runs instead."""
+    if engine is not None and engine not in ENGINES:
         raise ConfigError(f"unknown engine {engine!r}; expected one of {ENGINES}")
     if model is None:
         from .tracker import default_model_path
 
         default = default_model_path()
-        model = default if engine == "onnxruntime" else default.with_name("matrack_edge.onnx")
+        model = default if engine in (None, "onnxruntime") else default.with_name("matrack_edge.onnx")
+    if engine is None:
+        from .calibrate import calibrated_engine, calibration_path
+
+        choice = None
+        if isinstance(model, (str, os.PathLike)) and Path(model).is_file():
+            choice = calibrated_engine(model, read_metadata(model).get("matrack_rt.model_id", ""))
+        if choice is None:
+            return make_backend("onnxruntime", model, threads=threads)
+        name, calibrated_threads, graph = choice
+        try:
+            return engine_model(name, graph, threads or calibrated_threads)
+        except ModelFileError as exc:
+            import warnings
+
+            warnings.warn(f"{calibration_path(model)} chose {name}, which cannot run here ({exc}); "
+                          "running onnxruntime instead", RuntimeWarning, stacklevel=2)
+            return make_backend("onnxruntime", model, threads=threads)
     if engine == "onnxruntime":
         return make_backend("onnxruntime", model, threads=threads)
     if engine == "opencv":
         return OpenCVDnnBackend(model, threads=threads)
     return OpenVINOBackend(model, precision=engine.removeprefix("openvino-"), threads=threads or 1)
+
+
+def engine_label(backend) -> str:
+    """What runs the graphs, precision and graph-1 threads spelled out: ``openvino bf16, 1 thread``."""
+    name = getattr(backend, "name", None) or ("onnxruntime" if hasattr(backend, "intra_op_threads") else
+                                              type(backend).__name__)
+    precision = getattr(backend, "precision", None) or getattr(getattr(backend, "metadata", None), "precision", "?")
+    threads = getattr(backend, "intra_op_threads", None) or getattr(backend, "threads", None)
+    return f"{name} {precision}" + (f", {threads} thread{'s' if threads != 1 else ''}" if threads else "")

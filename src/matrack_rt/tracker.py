@@ -154,7 +154,9 @@ class Tracker:
 
     Args:
         model: path of graph 1, an already loaded :class:`OnnxModel` (to share it between
-            trackers), or another backend; ``None`` = the shipped default model.
+            trackers), or another backend; ``None`` = the shipped default model, on the engine
+            ``matrack-rt calibrate --engines ...`` chose on this machine when no ``ntc_model``,
+            ``providers`` or ``intra_op_threads`` is given (else onnxruntime).
         ntc_model: path of graph 2 when it is not beside graph 1 as ``<name>.ntc.onnx``.
         providers: onnxruntime execution providers (default: the best available, CPU last).
         intra_op_threads: graph-1 onnxruntime threads; None (default) = the model's
@@ -183,7 +185,11 @@ class Tracker:
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
                  lost_threshold: float | None = None, clip_margin: float = 2.0,
                  template_updates: bool = True, lost_search: LostSearch | None = None) -> None:
-        if model is None:
+        if model is None and ntc_model is None and providers is None and intra_op_threads is None:
+            from .backends import engine_model
+
+            model = engine_model(None)  # the shipped model; the engine calibrated here, else onnxruntime
+        elif model is None:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
             model = OnnxModel(model, ntc_model, providers=providers, intra_op_threads=intra_op_threads)
