@@ -572,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
         choice = calibrated_engine(default_file, OnnxModel(default_file).metadata.model_id)
         if choice:
             be = engine_model(None, default_file)
-            calibrated_row = {"variant": "calibrated", "model": choice[2].name, "provider": choice[0], "threads": "default",
+            calibrated_row = {"variant": "calib", "model": choice[2].name, "provider": choice[0], "threads": "default",
                               "resolved_threads": choice[1], "spin": True, "precision": getattr(be, "precision", "?"),
                               "engine": engine_label(be)}
             rows.append(("ours", calibrated_row, TrackerRow(be, frames, box, args.warmup), args.frames))
@@ -631,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
     ours = [r for r in report["results"] if not r["variant"].startswith("base:")]
     best, base_best = best_of(ours), best_of([r for r in report["results"] if r["variant"].startswith("base:")])
     # what Tracker() gets: the default model file's variant, default threads, spin on
-    default = next((r for r in ours if r["variant"] == ("calibrated" if calibrated_row else default_variant)
+    default = next((r for r in ours if r["variant"] == ("calib" if calibrated_row else default_variant)
                     and r["threads"] == "default" and r.get("spin", True) and "fps" in r), None)
     if best:
         pick = lambda r: {k: r[k] for k in ("variant", "model", "threads", "resolved_threads", "spin", "fps", "p50_ms")}  # noqa: E731

@@ -20,45 +20,38 @@ python -m matrack_rt.train --compact runs/edge_real/final.pt checkpoints/edge_re
 #     write it first with `python -m matrack_rt.train --compact runs/edge_real/final.pt
 #     checkpoints/edge_d3.pt --depth 3` and lower `steps` to that step + 1,500)
 until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d3.toml; done
-ck=runs/edge_d3/final.pt
+# 1c. the narrow 3-block model (sessions 7-11, shipped from session 11): every block's MLP pruned 768 -> 384
+#     and the head's branches to 48-32-16-8, keeping the heaviest units, then fine-tuned in stages
+#     (configs/edge_d3n.toml resumes from checkpoints/edge_d3n.pt; from the depth-3 final instead, first
+#     `python -m matrack_rt.train --compact runs/edge_d3/final.pt checkpoints/edge_d3n.pt --mlp-hidden 384
+#     --head-channels 48,32,16,8`, and set `steps` / `lr_drop_fraction` for each stage as the config's
+#     comments record them)
+until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
+ck=runs/edge_d3n/final.pt
 
-# 2. export; the lost threshold is chosen on dev/ (the validation set: never trained on), then the
-#    int8 variant and the compact resumable checkpoint
+# 2. export, judged as every stage is (benchmarks/candidate.sh: lost threshold and lost-target search
+#    chosen on validation data only - dev/ one pass for the threshold; dev/ with 5 restarts, darkened seed 0
+#    and a synthetic validation set, seeds disjoint from the report set, for the search - both int8
+#    recipes, every report set against the committed shipped files and NanoTrack, benchmarks/ship_check.py);
+#    the NTC band is the paper's (0.3, 0.8), the search-region floor (48 px) comes with the checkpoint
 mkdir -p results
-python export/export_onnx.py --checkpoint $ck --out runs/edge_d3/onnx --name matrack_edge
-thr=$(python benchmarks/ntc_ablation.py runs/edge_d3/onnx/matrack_edge.onnx --dataset otb --root "$dev" \
-      --lost-thresholds 0,0.1,0.2,0.3 --json results/ntc_sweep_dev.json | tail -1 \
-      | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
-# the NTC band: the paper's (0.3, 0.8); [0.5, 1] replaced the template on nearly every check (step 4);
-# the search-region floor (48 px) comes with the checkpoint's configuration
-# the lost-target search (session 6): arms swept on validation data only, dev/ with 5 restarts, darkened
-# seed 0 and a synthetic validation set (seeds disjoint from the report set); the best mean whose
-# restarts figure is within 1 point of holding still was 1.5,3,10 for the shipped weights
-# (benchmarks/results/lost_search/depth3_stage2.json, on the int8 graph; the sweeps below run the fp32 one)
 matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
+for sd in 1 2; do matrack-rt darken data/dev_night_s$sd --dataset otb --root "$dev" --seed $sd; done
 matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds mixed --first-seed 1000
-for set in "otb $dev --restarts 5" "uavdark135 data/dev_night" "synthetic data/synth_night_val"; do
-  set -- $set
-  python benchmarks/ntc_ablation.py runs/edge_d3/onnx/matrack_edge.onnx --dataset $1 --root $2 "${@:3}" \
-    --lost-thresholds "$thr" --lost-searches 1:1:0,1.5:3:0,1.5:3:3,1.5:3:10 --json results/lost_search_$1.json
+matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
+bash benchmarks/candidate.sh baselines
+bash benchmarks/candidate.sh $ck rebuild
+mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   # step 5 times it beside the new files
+for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
+  cp runs/cand_rebuild/$f models/$f
 done
-python export/export_onnx.py --checkpoint $ck --out models --name matrack_edge --lost-threshold "$thr" \
-  --update-band 0.3,0.8 --lost-search 1.5,3,10
-python export/quantize.py models/matrack_edge.onnx --int8-dynamic
-python export/quantize.py models/matrack_edge.onnx --int8-static --calib-dataset otb --calib-root ../shared/data/real/train
-python export/quantize.py models/matrack_edge.onnx --int8-hybrid --calib-dataset otb --calib-root ../shared/data/real/train
-# the int8 recipe with the head's convolutions in static int8 (session 7: faster graph 1, but 2.5 AUC points
-# below fp32 on dev/, so not the shipped .int8), written to models/head/ for the comparison of step 5
-mkdir -p models/head && cp models/matrack_edge.onnx models/matrack_edge.ntc.onnx models/head/
-python export/quantize.py models/head/matrack_edge.onnx --int8-dynamic --static-convs head \
-  --calib-dataset otb --calib-root ../shared/data/real/train
-python -m matrack_rt.train --compact $ck checkpoints/edge_d3.pt
+# engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
+python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32
+python -m matrack_rt.train --compact $ck checkpoints/edge_d3n.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
 #    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set
 #    (evaluation seeds, never trained on); the previous model re-exported as in step 5
-for sd in 1 2; do matrack-rt darken data/dev_night_s$sd --dataset otb --root "$dev" --seed $sd; done
-matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
 python export/export_onnx.py --checkpoint checkpoints/edge_synth.pt --out runs/prev_model --name matrack_edge --lost-threshold 0.1
 python export/quantize.py runs/prev_model/matrack_edge.onnx --int8-dynamic
 for spec in "matrack models/matrack_edge.onnx MATrack-edge" "matrack models/matrack_edge.int8.onnx MATrack-edge-int8" \
@@ -90,16 +83,9 @@ for v in "" .int8; do
     --json benchmarks/results/ntc_dev_night${v/./_}.json
 done
 
-# 5. speed on a quiet machine, side by side in one run with NanoTrack and the previous shipped model
-#    (edge_patch, from scratch, commit 07808ca: its files are graph format 1, so its committed compact
-#    checkpoint was exported again with today's exporter in step 3, lost threshold 0.1 as it shipped);
-#    rows take turns over 10 rounds so that a drifting host slows all of them alike
-#    (session 5 also ran int8h, OpenVINO f32, OpenCV DNN and the configs table: fps_cpu_session5.json)
+# 5. speed on a quiet machine, side by side in one run with NanoTrack and the files this rebuild
+#    replaced (step 2); rows take turns over 8 rounds so that a drifting host slows all of them alike
 python benchmarks/fps.py --model models/matrack_edge.onnx --peer-nanotrack ../shared/peers/nanotrack_v2 \
-  --baseline-model runs/prev_model/matrack_edge.onnx --threads default,1,2 --spin on,off --variants fp32,int8 \
-  --backends openvino-bf16 --profile --frames 500 --rounds 10 --json benchmarks/results/fps_cpu_session7.json \
-  --raw-graphs "session7-int8-static-head=models/head/matrack_edge.int8.onnx"
+  --baseline-model runs/prev_shipped/matrack_edge.onnx --threads default,0,1,2 --spin on --variants fp32,int8 \
+  --backends openvino-bf16 --no-torch --frames 300 --rounds 8 --json benchmarks/results/fps_cpu_session11.json
 python benchmarks/soak.py --model models/matrack_edge.onnx --json benchmarks/results/soak_cpu.json
-# measured and not shipped: .int8s slower; .int8h no faster end to end and 1-7 AUC points below fp32
-rm -f models/matrack_edge.int8s.onnx models/matrack_edge.int8s.ntc.onnx models/matrack_edge.int8h.onnx models/matrack_edge.int8h.ntc.onnx
-rm -rf models/head

@@ -283,8 +283,8 @@ def test_fps_default_row_is_the_calibrated_engine(micro_export, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     rep = json.loads(out.read_text())
     default = rep["summary"]["tracker_default"]
-    assert default["variant"] == "calibrated" and default["model"] == "m.onnx"
-    row = next(x for x in rep["results"] if x["variant"] == "calibrated")
+    assert default["variant"] == "calib" and default["model"] == "m.onnx"
+    row = next(x for x in rep["results"] if x["variant"] == "calib")
     assert row["provider"] == "openvino-f32" and row["engine"] == "openvino f32, 1 thread" and row["fps"] > 0
 
 
