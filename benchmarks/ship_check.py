@@ -5,7 +5,8 @@ the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json
 
     python benchmarks/ship_check.py results/candidates --name d3n10 [--json out.json]
 
-Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8`` or ``-int8head``) it judged.
+Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
+MatMuls in fp32, or ``-int8head``) it judged.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ def drift(reports: dict, int8: str, fp32: str) -> dict[str, float]:
 
 
 def pick_recipe(reports: dict, fp32: str) -> str:
-    """Rule 2: the recipe whose |drift| is within the bound on both sets, dynamic first; else the one
-    with the smaller largest |drift|."""
-    recipes = [f"{fp32}-int8", f"{fp32}-int8head"]
+    """Rule 2: the recipe whose |drift| is within the bound on both sets, in this order: the AKTG in
+    fp32 (the shipped recipe since session 11), all MatMuls dynamic, the static head; else the one with
+    the smaller largest |drift|."""
+    recipes = [f"{fp32}-int8gates", f"{fp32}-int8", f"{fp32}-int8head"]
     worst = {r: max(abs(v) for v in drift(reports, r, fp32).values()) for r in recipes if r in reports["dev"]}
     within = [r for r in worst if worst[r] <= DRIFT_BOUND]
     return within[0] if within else min(worst, key=worst.get)

@@ -1,13 +1,16 @@
 #!/usr/bin/env python
 """Precision variants of an exported model pair (DESIGN.md section 5).
 
-    python export/quantize.py MODEL.onnx [--int8-dynamic [--static-convs head]] [--int8-hybrid] [--int8-static] [--fp16]
+    python export/quantize.py MODEL.onnx [--int8-dynamic [--static-convs head] [--fp32-gates]] [--int8-hybrid] [--int8-static] [--fp16]
                               [--calib-frames N] [--calib-dataset otb --calib-root DIR] [--static-ops MatMul,Conv]
 
 Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and the same model id:
 - ``<stem>.int8.onnx``: dynamic int8 MatMuls, QInt8 weights, after ``quant_pre_process`` (QUInt8
   measured slower here); with ``--static-convs head`` the head's convolutions also run static int8
-  (QLinearConv, calibrated as for ``.int8s``; a dynamic ConvInteger head measured slower);
+  (QLinearConv, calibrated as for ``.int8s``; a dynamic ConvInteger head measured slower); with
+  ``--fp32-gates`` the AKTG's small MatMuls (its local, gate and classifier MLPs, 18 of graph 1's 33
+  weight MatMuls with 64-wide inputs) stay fp32 and only the block and MHB projections go int8
+  (the shipped recipe since session 11: closer to fp32, as fast);
 - ``<stem>.int8h.onnx``: hybrid int8: the MatMuls dynamic as in ``.int8``, and the stem's
   convolutions (``/patch_embed/``) static int8 (QLinearConv: uint8 activations, per-channel int8
   weights), their activation ranges calibrated as for ``.int8s``; the head's convolutions stay fp32;
@@ -131,8 +134,19 @@ def _static_convs(pre: Path, out: Path, scopes: tuple[str, ...], reader) -> None
                     per_channel=True)
 
 
+# the AKTG's MatMuls by the modules they sit in (--fp32-gates keeps them fp32)
+GATE_SCOPES = ("/aktg/", "/local/")
+
+
+def _gate_matmuls(pre: Path) -> list[str]:
+    """Names the dynamic quantizer gives the AKTG's MatMuls in ``pre`` (a Gemm that
+    ``quant_pre_process`` fused from MatMul + Add is split back into ``<name>_MatMul`` + Add)."""
+    return [n.name + ("_MatMul" if n.op_type == "Gemm" else "") for n in onnx.load(str(pre)).graph.node
+            if n.op_type in ("MatMul", "Gemm") and any(s in n.name for s in GATE_SCOPES)]
+
+
 def _int8_matmuls(model: Path, out: Path, per_channel: bool, static_convs: tuple[str, ...], calib_frames: int,
-                  dataset: str | None, root: str | None) -> None:
+                  dataset: str | None, root: str | None, fp32_gates: bool = False) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
@@ -146,12 +160,15 @@ def _int8_matmuls(model: Path, out: Path, per_channel: bool, static_convs: tuple
             reader = _calibration_reader(calibration_crops(model, calib_frames, dataset=dataset, root=root))
             _static_convs(pre, convs, static_convs, reader)
             pre = convs
+        skip = _gate_matmuls(pre) if fp32_gates else []
+        if fp32_gates and not skip:
+            raise SystemExit(f"{model}: no AKTG MatMuls (under {GATE_SCOPES}) to keep in fp32")
         quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
-                         per_channel=per_channel)
+                         per_channel=per_channel, nodes_to_exclude=skip)
 
 
 def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str, ...] = (), calib_frames: int = 200,
-                 dataset: str | None = None, root: str | None = None) -> Path:
+                 dataset: str | None = None, root: str | None = None, fp32_gates: bool = False) -> Path:
     """``.int8``: MatMul weights to int8 (one scale per tensor, or per output column with
     ``per_channel``), activations quantized on the fly. Convolutions stay fp32, except those under
     ``static_convs`` (``CONV_SCOPES``), which run static int8 with activation ranges calibrated on
@@ -159,12 +176,16 @@ def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str
     (192 -> 288 channels) is graph 1's largest node, and QLinearConv runs it in integer arithmetic
     where a dynamic scheme cannot (ConvInteger re-quantizes every activation; measured slower).
     Measured in session 7: graph 1 12-14% faster, but 2.5 AUC points below fp32 on dev/, so the
-    shipped ``.int8`` is the plain dynamic recipe."""
+    shipped ``.int8`` is the plain dynamic recipe. ``fp32_gates``: the AKTG's MatMuls stay fp32
+    (session 11, the shipped narrow model: AUC drift from fp32 -0.0 on dev/ and -0.8 on the synthetic
+    set against +0.2 and -1.3 with every MatMul in int8, end-to-end speed equal within noise)."""
     out = model.with_name(model.stem + ".int8.onnx")
-    _int8_matmuls(model, out, per_channel, static_convs, calib_frames, dataset, root)
+    _int8_matmuls(model, out, per_channel, static_convs, calib_frames, dataset, root, fp32_gates)
     precision = "int8-dynamic-per-channel" if per_channel else "int8-dynamic"
     if static_convs:
         precision += "+static-" + "-".join(static_convs)
+    if fp32_gates:
+        precision += "+fp32-gates"
     return _finish(_meta(model), out, _ntc(model), precision)
 
 
@@ -213,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-channel", action="store_true", help="int8 dynamic: one weight scale per output column")
     ap.add_argument("--static-convs", default="", help="int8 dynamic: also run these convolutions in static int8 "
                     f"(comma-separated, of {','.join(CONV_SCOPES)}; calibrated as --int8-static)")
+    ap.add_argument("--fp32-gates", action="store_true", help="int8 dynamic: keep the AKTG's small MatMuls in fp32")
     ap.add_argument("--int8-hybrid", action="store_true", help="int8 MatMuls (dynamic) and stem convolutions (static)")
     ap.add_argument("--int8-static", action="store_true")
     ap.add_argument("--fp16", action="store_true")
@@ -224,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     static_convs = tuple(s for s in args.static_convs.split(",") if s)  # checked before anything is written
     variants = {
         "int8_dynamic": lambda: int8_dynamic(args.model, args.per_channel, static_convs, args.calib_frames,
-                                             args.calib_dataset, args.calib_root),
+                                             args.calib_dataset, args.calib_root, args.fp32_gates),
         "int8_hybrid": lambda: int8_hybrid(args.model, args.calib_frames, args.calib_dataset, args.calib_root),
         "int8_static": lambda: int8_static(args.model, args.calib_frames, tuple(args.static_ops.split(",")),
                                            args.calib_dataset, args.calib_root),

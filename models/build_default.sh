@@ -45,6 +45,8 @@ mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   
 for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
   cp runs/cand_rebuild/$f models/$f
 done
+# the shipped int8 recipe (session 11): the AKTG's small MatMuls in fp32 (closer to fp32, as fast)
+python export/quantize.py models/matrack_edge.onnx --int8-dynamic --fp32-gates
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
 python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32
 python -m matrack_rt.train --compact $ck checkpoints/edge_d3n.pt

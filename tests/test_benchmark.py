@@ -206,7 +206,8 @@ def test_choose_lost_search_refuses_mismatched_sets():
         choose({"a": {"2:2:2": 1.0}}, "a", 1.0)
 
 
-def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float = 0.01, head: dict | None = None):
+def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float = 0.01, head: dict | None = None,
+                  gates: dict | None = None):
     """Per-set report JSONs as ``matrack-rt report --against MATrack-edge-d3b-int8 --json`` writes them:
     AUC in [0, 1] per set for the candidate int8 (its paired gap to the shipped file = the AUC difference,
     standard error ``se``), its fp32, the shipped int8 and NanoTrack."""
@@ -222,6 +223,8 @@ def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float =
                       "MATrack-edge-d3b-int8": row(shipped[s]), "NanoTrackV2": row(peer[s], gap(peer[s], shipped[s]))}
         if head:
             reports[s]["MATrack-c-int8head"] = row(head[s], gap(head[s], shipped[s]))
+        if gates:
+            reports[s]["MATrack-c-int8gates"] = row(gates[s], gap(gates[s], shipped[s]))
     return reports
 
 
@@ -251,6 +254,11 @@ def test_ship_check_picks_the_recipe_within_the_drift_bound():
     assert out["recipe"] == "MATrack-c-int8head"  # dynamic drifts -2.0 on dev/, the head recipe 0
     out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
     assert out["recipe"] == "MATrack-c-int8" and out["rules"]["iv_drift_within_bound"] is False
+    # all three within the bound: the AKTG-in-fp32 recipe first; only it outside: the dynamic one
+    out = judge(_ship_reports(fp32, fp32, _BASE, _PEER, head=fp32, gates=fp32), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["recipe"] == "MATrack-c-int8gates"
+    out = judge(_ship_reports(fp32, fp32, _BASE, _PEER, gates=_BASE), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["recipe"] == "MATrack-c-int8"
 
 
 def test_ntc_ablation_single_threshold_is_set_not_swept(micro_export, tmp_path):

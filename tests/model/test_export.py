@@ -147,6 +147,7 @@ def _quantize_module():
 @pytest.mark.parametrize("variant, precision, suffix, int8_ops, tol", [
     ("dynamic", "int8-dynamic", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
     ("per_channel", "int8-dynamic-per-channel", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
+    ("gates", "int8-dynamic+fp32-gates", "int8", {"DynamicQuantizeMatMul", "MatMulInteger"}, 0.05),
     ("head", "int8-dynamic+static-head", "int8", {"QLinearConv"}, 0.1),
     ("hybrid", "int8-hybrid", "int8h", {"QLinearConv"}, 0.1),
     ("static", "int8-static-qdq", "int8s", {"QuantizeLinear"}, 0.1),
@@ -162,6 +163,7 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
     shutil.copyfile(g1.with_name("edge.ntc.onnx"), tmp_path / "edge.ntc.onnx")
     q = _quantize_module()
     out = {"dynamic": lambda: q.int8_dynamic(src), "per_channel": lambda: q.int8_dynamic(src, True),
+           "gates": lambda: q.int8_dynamic(src, fp32_gates=True),
            "head": lambda: q.int8_dynamic(src, static_convs=("head",), calib_frames=8),
            "hybrid": lambda: q.int8_hybrid(src, calib_frames=8), "static": lambda: q.int8_static(src, 8)}[variant]()
     assert out.name == f"edge.{suffix}.onnx" and out.with_name(f"edge.{suffix}.ntc.onnx").is_file()
@@ -171,6 +173,11 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
         assert all("/head/" in n.name for n in nodes if n.op_type == "Conv")
         assert any(n.op_type == "QLinearConv" and "/patch_embed/" in n.name for n in nodes)
         assert {n.op_type for n in nodes} & {"DynamicQuantizeMatMul", "MatMulInteger"}
+    if variant == "gates":  # the AKTG's MatMuls stay fp32, every other weight MatMul is int8
+        ints = [n for n in nodes if n.op_type == "MatMulInteger"]
+        assert ints and not any(g in n.name for n in ints for g in ("/aktg/", "/local/"))
+        assert any(n.op_type in ("MatMul", "Gemm") and "/aktg/" in n.name for n in nodes)
+        assert any("/attn/qkv/" in n.name for n in ints) and any("/mlp/" in n.name for n in ints)
     if variant == "head":  # the reverse: every head conv in int8, the stem's in fp32
         assert all("/patch_embed/" in n.name for n in nodes if n.op_type == "Conv")
         assert sum(n.op_type == "QLinearConv" and "/head/" in n.name for n in nodes) == 5
