@@ -9,6 +9,9 @@ dev=../shared/data/real/dev
 # 0. pretrained stem and real-appearance data (once per machine; both checked / refused when wrong)
 matrack-rt fetch-weights mobilenet_v2
 [ -d data/extra ] || matrack-rt fetch-data data/extra --sequences ../shared/data/real/train
+# pseudo-labelled real video for the narrow stages from session 11 on (NanoTrack v2 as teacher,
+# forward-backward checked; configs/edge_d3n.toml reads data/pseudo)
+[ -d data/pseudo ] || matrack-rt pseudo-label data/pseudo --video data/extra/videos/vtest.avi
 
 # 1. train in stages: each invocation stops cleanly after `time_budget_minutes` and the next one
 #    resumes (runs/edge_real/last.pt, or on a fresh machine the committed checkpoints/edge_real.pt;

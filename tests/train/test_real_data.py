@@ -128,13 +128,15 @@ def test_prepare_extra_data_from_packages(tmp_path):
         f"{stamps}/flat.png": png(np.dstack([np.full((100, 80, 3), 90, np.uint8), blob(100, 80)[..., 3]])),
     })
     debs = build_deb(tmp_path, "opencv-doc", {f"{data}/photo.jpg": cv2.imencode(".jpg", photo)[1].tobytes(),
-                                              f"{data}/tiny.png": png(photo[:50, :50])})
+                                              f"{data}/tiny.png": png(photo[:50, :50]),
+                                              f"{data}/vtest.avi": b"the clip's bytes"})
     out = tmp_path / "extra"
     counts = prepare_extra_data(out, debs=debs)
-    assert counts == {"stamps": 2, "backgrounds": 1}
+    assert counts == {"stamps": 2, "backgrounds": 1, "videos": 1}  # the fake clip decodes to no background
     assert sorted(p.name for p in (out / "stamps").iterdir()) == ["0000.png", "0001.png"]
+    assert (out / "videos" / "vtest.avi").read_bytes() == b"the clip's bytes"  # kept as it came, for pseudo-label
     manifest = (out / "MANIFEST.tsv").read_text().splitlines()
-    assert len(manifest) == 4 and "GPL-2.0" in manifest[1]
+    assert len(manifest) == 5 and "GPL-2.0" in manifest[1] and manifest[-1].startswith("videos/vtest.avi\t")
     assert len(list(tmp_path.glob("extra.part-*"))) == 0
     with pytest.raises(DatasetError, match="not empty"):  # never overwrites prepared data
         prepare_extra_data(out, debs=debs)

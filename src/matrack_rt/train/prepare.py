@@ -8,6 +8,8 @@ installed), unpacks them (``dpkg -x``) and writes:
 - ``OUT/backgrounds/*.jpg``: photos and every 15th frame of ``vtest.avi`` / ``tree.avi`` from
   ``opencv-doc`` (OpenCV's sample data), and, with ``--sequences DIR``, every 10th frame of those
   real training sequences;
+- ``OUT/videos/vtest.avi``: that clip itself (a static camera over people walking), for
+  ``matrack-rt pseudo-label`` (:mod:`matrack_rt.train.pseudo`);
 - ``OUT/MANIFEST.tsv``: every written file's source package and licence.
 
 Files are written to a temporary folder beside OUT and moved into place at the end, so an
@@ -102,7 +104,7 @@ def prepare_extra_data(out: str | Path, sequences: str | Path | None = None,
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=out.name + ".part-", dir=out.parent))
     rows: list[str] = ["file\tsource\tlicence"]
-    counts = {"stamps": 0, "backgrounds": 0}
+    counts = {"stamps": 0, "backgrounds": 0, "videos": 0}
     try:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
@@ -135,6 +137,11 @@ def prepare_extra_data(out: str | Path, sequences: str | Path | None = None,
             for video in ("vtest.avi", "tree.avi"):
                 for i, frame in _video_frames(data / video, 15):
                     add_background(frame, f"opencv-doc:{video}#{i}", licence)
+            (stage / "videos").mkdir()
+            if (data / "vtest.avi").is_file():  # background subtraction finds its walkers: pseudo-labels
+                shutil.copyfile(data / "vtest.avi", stage / "videos" / "vtest.avi")
+                rows.append(f"videos/vtest.avi\topencv-doc:vtest.avi\t{licence}")
+                counts["videos"] += 1
         if seq_root is not None:
             for seq in sorted(p for p in seq_root.iterdir() if (p / "img").is_dir()):
                 for f in sorted((seq / "img").iterdir())[::10]:
