@@ -59,6 +59,14 @@ def _clip(n=50, seed=0):
     return frames, np.array(boxes, np.float64)
 
 
+def _write_clip(path, frames):
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (frames[0].shape[1], frames[0].shape[0]))
+    for f in frames:
+        w.write(f)
+    w.release()
+    return path
+
+
 class TruthTracker:
     """A teacher that answers the true box: it knows the clip (forward or reversed)."""
 
@@ -97,11 +105,7 @@ def test_a_faithful_teacher_yields_tracks_a_stuck_one_none():
 
 def test_written_sequences_read_back_as_otb(tmp_path):
     frames, boxes = _clip()
-    video = tmp_path / "clip.avi"
-    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
-    for f in frames:
-        w.write(f)
-    w.release()
+    video = _write_clip(tmp_path / "clip.avi", frames)
     out = tmp_path / "pseudo"
     # the decoded frames differ from the written ones (JPEG), so the truth teacher keys on the decoded clip
     from matrack_rt.train.pseudo import read_video
@@ -115,11 +119,7 @@ def test_written_sequences_read_back_as_otb(tmp_path):
 
 def test_nothing_is_written_when_no_track_passes_or_the_input_is_bad(tmp_path):
     frames, _ = _clip()
-    video = tmp_path / "clip.avi"
-    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (160, 120))
-    for f in frames:
-        w.write(f)
-    w.release()
+    video = _write_clip(tmp_path / "clip.avi", frames)
     out = tmp_path / "pseudo"
     with pytest.raises(DatasetError, match="no track passed"):
         pseudo_label_videos(out, [video], StuckTracker, CFG)
