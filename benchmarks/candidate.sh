@@ -11,13 +11,14 @@
 #
 # Needs data/dev_night{,_s1,_s2}, data/synth_night_val and data/synth_night_eval (models/build_default.sh
 # writes them). DARK_SEEDS (default "0 1 2": data/dev_night, data/dev_night_sN) and SYNTH_EVAL (default
-# data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen.
+# data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen;
+# SHIPPED (default MATrack-edge-d3b-int8) names the shipped int8 file's rows the tables are paired against.
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
 set -euo pipefail
 dev=../shared/data/real/dev
-shipped=MATrack-edge-d3b-int8
+shipped=${SHIPPED:-MATrack-edge-d3b-int8}
 seeds=${DARK_SEEDS:-0 1 2} synth=${SYNTH_EVAL:-data/synth_night_eval}
 dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
 for d in data/dev_night data/synth_night_val "$synth" $(for sd in $seeds; do dark $sd; done); do
@@ -91,4 +92,4 @@ eval_all matrack $out/matrack_edge.int8.onnx MATrack-$name-int8 "$RES"
 eval_all matrack $out/gates/matrack_edge.int8.onnx MATrack-$name-int8gates "$RES"
 eval_all matrack $out/head/matrack_edge.int8.onnx MATrack-$name-int8head "$RES"
 table "$RES" $name | tee "$RES/table_$name.txt"
-python benchmarks/ship_check.py "$RES" --name $name --json "$RES/ship_check_$name.json"
+python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --json "$RES/ship_check_$name.json"

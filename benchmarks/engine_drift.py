@@ -3,14 +3,19 @@
 
     python benchmarks/engine_drift.py [MODEL.onnx] --engines openvino-bf16,openvino-f32 \
         [--dev ../shared/data/real/dev] [--synthetic data/synth_night_eval] [--workers 2] \
-        [--results results/engine_drift] [--out MODEL.engines.json]
+        [--restarts 5] [--results results/engine_drift] [--out MODEL.engines.json]
 
-Tracks both sets with ``matrack-rt eval``'s runner (one pass, the model's own settings) on onnxruntime
-fp32 and on each engine, the same frames for all, and writes ``<fp32 name>.engines.json`` beside the
+Tracks both sets with ``matrack-rt eval``'s runner (the model's own settings) on onnxruntime fp32 and on
+each engine, the same frames for all, and writes ``<fp32 name>.engines.json`` beside the
 fp32 graph: per engine and set the AUC, the reference AUC and their difference (``drift``), with the
 model id and this command. ``matrack-rt calibrate --engines`` lets an engine compete only when each
 drift is within ``matrack_rt.calibrate.DRIFT_BOUND`` (1 AUC point: issue 10's bound for a shipped
 variant). The file is written whole at the end (a failed run leaves the old one as it was).
+
+``--restarts K`` reads each set as the mean over K runs per sequence from later start frames (``matrack-rt
+eval --restarts``). One pass is chaotic: OpenVINO f32, equal to onnxruntime to 1e-6 per call, drifted
++1.37 and -0.85 AUC on dev/ in one pass (session 11), as much as bf16 did, so a one-pass check cannot tell
+an exact engine from an inexact one; the restart mean is the steadier read of the same frames.
 """
 
 from __future__ import annotations
@@ -33,10 +38,11 @@ SET_DATASETS = {"dev": "otb", "synthetic": "synthetic"}
 
 
 def drift_record(model_id: str, reference: dict[str, float], engines: dict[str, dict[str, float]],
-                 command: str) -> dict:
+                 command: str, restarts: int = 1) -> dict:
     """The checks file: AUCs in points, drift = engine - reference, rounded to 0.01."""
     return {
         "model_id": model_id, "reference": "onnxruntime fp32", "bound": DRIFT_BOUND, "command": command,
+        "restarts": restarts,
         "date": time.strftime("%Y-%m-%d"),
         "engines": {e: {s: {"auc": round(a, 2), "reference_auc": round(reference[s], 2),
                             "drift": round(a - reference[s], 2)} for s, a in sets.items()}
@@ -51,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dev", default="../shared/data/real/dev", help="dev/ sequences (OTB layout)")
     ap.add_argument("--synthetic", default="data/synth_night_eval", help="synthetic night set (matrack-rt synth)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--restarts", type=int, default=1, help="runs per sequence from later start frames (1 = one pass)")
     ap.add_argument("--results", type=Path, default=Path("results/engine_drift"))
     ap.add_argument("--out", type=Path, help="default: <fp32 name>.engines.json beside the fp32 graph")
     args = ap.parse_args(argv)
@@ -58,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     bad = [e for e in engines if e not in ENGINES or e == "onnxruntime"]
     if bad or not engines:
         ap.error(f"--engines: {bad or 'none'}; expected some of {[e for e in ENGINES if e != 'onnxruntime']}")
+    if args.restarts < 1:
+        ap.error(f"--restarts must be >= 1, got {args.restarts}")
     fp32 = fp32_graph_of(args.model or default_model_path())
     model_id = read_metadata(fp32).get("matrack_rt.model_id", "")
     roots = {"dev": args.dev, "synthetic": args.synthetic}
@@ -70,11 +79,13 @@ def main(argv: list[str] | None = None) -> int:
         spec = TrackerSpec("matrack", str(fp32), engine, engine=engine)
         for name in CHECK_SETS:
             ds = SET_DATASETS[name]
-            out = run_dataset(spec, ds, roots[name], results, workers=args.workers, progress=False)
-            auc.setdefault(engine, {})[name] = 100 * report(results, ds, roots[name], trackers=[out.name])[out.name]["auc"]
+            out = run_dataset(spec, ds, roots[name], results, workers=args.workers, progress=False,
+                              restarts=args.restarts)
+            scores = report(results, ds, roots[name], trackers=[out.name], restarts=args.restarts)
+            auc.setdefault(engine, {})[name] = 100 * scores[out.name]["auc"]
             print(f"{engine:<14} {name:<10} AUC {auc[engine][name]:.2f}", flush=True)
     command = "python benchmarks/engine_drift.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    record = drift_record(model_id, auc["onnxruntime"], {e: auc[e] for e in engines}, command)
+    record = drift_record(model_id, auc["onnxruntime"], {e: auc[e] for e in engines}, command, args.restarts)
     dst = args.out or engine_checks_path(fp32)
     tmp = dst.with_name(dst.name + ".tmp")
     tmp.write_text(json.dumps(record, indent=2) + "\n")

@@ -3,7 +3,10 @@
 the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json``, each made with
 ``--against`` the shipped int8 file). Speed (rule (v)) is a separate fps.py run.
 
-    python benchmarks/ship_check.py results/candidates --name d3n10 [--json out.json]
+    python benchmarks/ship_check.py results/candidates --name d3n10 [--shipped NAME] [--json out.json]
+
+``--shipped`` names the shipped int8 file's result folder the reports were made ``--against`` (default
+MATrack-edge-d3b-int8; candidate.sh takes the same name from ``SHIPPED``).
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
 MatMuls in fp32, or ``-int8head``) it judged.
@@ -35,15 +38,15 @@ def pick_recipe(reports: dict, fp32: str) -> str:
     return within[0] if within else min(worst, key=worst.get)
 
 
-def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str]) -> dict:
+def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED) -> dict:
     """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets (the first
     takes darkened seed 0's place) and synth. Returns each rule's figures and verdict."""
     cand = pick_recipe(reports, fp32)
     auc = {s: reports[s][cand]["auc"] for s in reports}
     peer = {s: reports[s][PEER]["auc"] for s in reports}
     paired = {s: reports[s][cand]["paired"] for s in reports}
-    if any(p["against"] != SHIPPED for p in paired.values()):
-        raise ValueError(f"every report must be made with --against {SHIPPED}")
+    if any(p["against"] != shipped for p in paired.values()):
+        raise ValueError(f"every report must be made with --against {shipped}")
     dark_mean = sum(auc[s] for s in dark_sets) / len(dark_sets)
     peer_dark_mean = sum(peer[s] for s in dark_sets) / len(dark_sets)
     floors = {"dev": auc["dev"] >= DEV_FLOOR, dark_sets[0]: auc[dark_sets[0]] >= peer[dark_sets[0]],
@@ -64,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", help="the RESULTS folder of candidate.sh")
     ap.add_argument("--name", required=True, help="the NAME given to candidate.sh")
+    ap.add_argument("--shipped", default=SHIPPED, help="the shipped int8 file's result name")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     res = Path(args.results)
@@ -74,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing or not dark_sets:
         ap.error(f"{res}: missing report_{args.name}_<set>.json for {sorted(missing) or 'the darkened sets'}")
     try:
-        out = judge(reports, f"MATrack-{args.name}", dark_sets)
+        out = judge(reports, f"MATrack-{args.name}", dark_sets, args.shipped)
     except (KeyError, ValueError) as exc:
         ap.error(f"{res}: {exc}")
     print(f"recipe {out['recipe']}  (drift dev {100 * out['drift']['dev']:+.1f}, synth {100 * out['drift']['synth']:+.1f})")

@@ -261,6 +261,14 @@ def test_ship_check_picks_the_recipe_within_the_drift_bound():
     assert out["recipe"] == "MATrack-c-int8"
 
 
+def test_ship_check_refuses_reports_paired_against_another_file():
+    judge = _load_script("ship_check").judge
+    reports = _ship_reports(_BASE, _BASE, _BASE, _PEER)
+    with pytest.raises(ValueError, match="--against MATrack-d3n9a-int8gates"):
+        judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], shipped="MATrack-d3n9a-int8gates")
+    assert judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], shipped="MATrack-edge-d3b-int8")["recipe"]
+
+
 def test_ntc_ablation_single_threshold_is_set_not_swept(micro_export, tmp_path):
     rep, _ = _ntc_ablation(micro_export, tmp_path, 10, 1_000_330, "--lost-thresholds", "0.3",
                            "--lost-searches", "1:1:0", "--sweep-only")
@@ -296,16 +304,27 @@ def test_fps_default_row_is_the_calibrated_engine(micro_export, tmp_path):
     assert row["provider"] == "openvino-f32" and row["engine"] == "openvino f32, 1 thread" and row["fps"] > 0
 
 
-@pytest.mark.parametrize("reference, engine, drift", [
-    ({"dev": 59.1, "synthetic": 51.9}, {"dev": 58.2, "synthetic": 50.9}, {"dev": -0.9, "synthetic": -1.0}),
-    ({"dev": 50.0, "synthetic": 50.0}, {"dev": 51.004, "synthetic": 49.996}, {"dev": 1.0, "synthetic": -0.0}),
+@pytest.mark.parametrize("reference, engine, drift, restarts", [
+    ({"dev": 59.1, "synthetic": 51.9}, {"dev": 58.2, "synthetic": 50.9}, {"dev": -0.9, "synthetic": -1.0}, 1),
+    ({"dev": 50.0, "synthetic": 50.0}, {"dev": 51.004, "synthetic": 49.996}, {"dev": 1.0, "synthetic": -0.0}, 5),
 ])
-def test_engine_drift_record(reference, engine, drift):
+def test_engine_drift_record(reference, engine, drift, restarts):
     from matrack_rt.calibrate import engine_check_failure
 
-    rec = _load_script("engine_drift").drift_record("id1", reference, {"openvino-bf16": engine}, "cmd")
+    rec = _load_script("engine_drift").drift_record("id1", reference, {"openvino-bf16": engine}, "cmd", restarts)
     assert rec["model_id"] == "id1" and rec["bound"] == 1.0 and rec["command"] == "cmd"
+    assert rec["restarts"] == restarts
     got = rec["engines"]["openvino-bf16"]
     assert {s: v["drift"] for s, v in got.items()} == pytest.approx(drift)
     assert got["dev"]["reference_auc"] == round(reference["dev"], 2)
     assert engine_check_failure("openvino-bf16", got) is None  # what calibrate reads back
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--engines", "openvino-f32", "--restarts", "0"], "--restarts must be >= 1"),
+    (["--engines", "onnxruntime"], "--engines"),
+])
+def test_engine_drift_refuses_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit):
+        _load_script("engine_drift").main(argv)
+    assert message in capsys.readouterr().err
