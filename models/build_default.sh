@@ -30,7 +30,12 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 #     --head-channels 48,32,16,8`, and set `steps` / `lr_drop_fraction` for each stage as the config's
 #     comments record them)
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
-ck=runs/edge_d3n/final.pt
+# 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
+#     first two blocks, fine-tuned (configs/edge_d2n.toml resumes from checkpoints/edge_d2n.pt, now the
+#     step-24,600 compact; from stage a instead, first `python -m matrack_rt.train --compact
+#     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records)
+until [ -f runs/edge_d2n/final.pt ]; do python -m matrack_rt.train configs/edge_d2n.toml; done
+ck=runs/edge_d2n/final.pt
 
 # 2. export, judged as every stage is (benchmarks/candidate.sh: lost threshold and lost-target search
 #    chosen on validation data only - dev/ one pass for the threshold; dev/ with 5 restarts, darkened seed 0
@@ -52,7 +57,7 @@ done
 python export/quantize.py models/matrack_edge.onnx --int8-dynamic --fp32-gates
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
 python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32
-python -m matrack_rt.train --compact $ck checkpoints/edge_d3n.pt
+python -m matrack_rt.train --compact $ck checkpoints/edge_d2n.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
 #    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set
