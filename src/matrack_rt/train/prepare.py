@@ -79,17 +79,20 @@ def _unpack(deb: Path, dest: Path) -> Path:
     return dest
 
 
-def _video_frames(path: Path, every: int):
+def video_frames(path: Path, every: int = 1):
+    """``(index, frame)`` of every ``every``-th frame of a video file, decoded in order."""
     cap = cv2.VideoCapture(str(path))
-    i = 0
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        if i % every == 0:
-            yield i, frame
-        i += 1
-    cap.release()
+    try:  # released also when the caller stops early (the generator is closed)
+        i = 0
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if i % every == 0:
+                yield i, frame
+            i += 1
+    finally:
+        cap.release()
 
 
 def prepare_extra_data(out: str | Path, sequences: str | Path | None = None,
@@ -135,7 +138,7 @@ def prepare_extra_data(out: str | Path, sequences: str | Path | None = None,
             for f in sorted(p for p in data.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
                 add_background(cv2.imread(str(f), cv2.IMREAD_COLOR), f"opencv-doc:{f.name}", licence)
             for video in ("vtest.avi", "tree.avi"):
-                for i, frame in _video_frames(data / video, 15):
+                for i, frame in video_frames(data / video, 15):
                     add_background(frame, f"opencv-doc:{video}#{i}", licence)
             (stage / "videos").mkdir()
             if (data / "vtest.avi").is_file():  # background subtraction finds its walkers: pseudo-labels

@@ -16,6 +16,7 @@ check trivially (both tracks stand still), so the track's last box must also sti
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -27,6 +28,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from ..eval.metrics import overlap_ratio
+from .prepare import video_frames
 
 Box = tuple[float, float, float, float]
 
@@ -122,14 +124,7 @@ def read_video(path: str | Path, max_frames: int = 2000) -> list[np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"video not found: {path}")
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while len(frames) < max_frames:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame)
-    cap.release()
+    frames = [f for _, f in itertools.islice(video_frames(path), max_frames)]
     if len(frames) < 2:
         raise DatasetError(f"{path}: no readable video frames (expected a video file OpenCV can decode)")
     return frames
