@@ -267,10 +267,21 @@ def run_rounds(rows: list[tuple[ClipRow, int]], rounds: int, log=print, settle_s
         log(f"  round {r + 1}/{rounds} done", flush=True)
 
 
-def round_ratio(a: dict, b: dict) -> dict:
-    """Ratio of two rows' FPS round by round (frames timed close together): median, min and max."""
-    rs = [x / y for x, y in zip(a["round_fps"], b["round_fps"])]
-    return {"median": float(np.median(rs)), "min": min(rs), "max": max(rs), "rounds": len(rs)} if rs else {}
+def round_ratio(a: dict, b: dict, resamples: int = 2000) -> dict:
+    """Ratio of two rows' FPS round by round (frames timed close together): median, min and max, and
+    a 95% bootstrap interval of the median over the rounds (seeded: the same rounds give the same
+    interval). ``verdict`` reads the interval against 1.0: on this kind of shared host a median of
+    0.96x or 1.09x alone cannot tell a slower tracker from host noise, the interval can."""
+    rs = np.array([x / y for x, y in zip(a["round_fps"], b["round_fps"])], np.float64)
+    if rs.size == 0:
+        return {}
+    out = {"median": float(np.median(rs)), "min": float(rs.min()), "max": float(rs.max()), "rounds": int(rs.size)}
+    if rs.size >= 4:  # fewer rounds: a resampled median is one of three values, no interval to speak of
+        picks = np.random.default_rng(0).integers(0, rs.size, (resamples, rs.size))
+        lo, hi = np.percentile(np.median(rs[picks], axis=1), [2.5, 97.5])
+        out["median_ci95"] = [float(lo), float(hi)]
+        out["verdict"] = "faster" if lo > 1.0 else "slower" if hi < 1.0 else "within noise"
+    return out
 
 
 def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
@@ -653,7 +664,9 @@ def main(argv: list[str] | None = None) -> int:
                                         if not k.endswith("_by_round")}))
         for k, v in summary.items():
             if k.endswith("_by_round") and v:
-                print(f"  {k}: median {v['median']:.2f}x (min {v['min']:.2f}, max {v['max']:.2f}, {v['rounds']} rounds)")
+                ci = (f", 95% interval {v['median_ci95'][0]:.2f}-{v['median_ci95'][1]:.2f}: {v['verdict']}"
+                      if "median_ci95" in v else "")
+                print(f"  {k}: median {v['median']:.2f}x (min {v['min']:.2f}, max {v['max']:.2f}, {v['rounds']} rounds{ci})")
     if report["ratios"]:
         print("ratios: " + ", ".join(f"{k} {v:.2f}x" for k, v in report["ratios"].items()))
     if args.configs:

@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +85,27 @@ def test_fps_turn_order_is_a_permutation_that_changes(rows):
 def test_fps_round_ratio(a, b, median, lo, hi):
     r = _fps_module().round_ratio({"round_fps": a}, {"round_fps": b})
     assert (r["median"], r["min"], r["max"], r["rounds"]) == (median, lo, hi, len(a))
+    assert "median_ci95" not in r  # too few rounds for an interval
+
+
+@pytest.mark.parametrize("ratios, verdict", [
+    ([1.30, 1.25, 1.40, 1.28, 1.35, 1.22, 1.31, 1.27], "faster"),   # every round ahead
+    ([0.70, 0.80, 0.75, 0.78, 0.72, 0.81, 0.77, 0.74], "slower"),
+    ([0.70, 1.30, 0.80, 1.25, 0.95, 1.10, 0.85, 1.20], "within noise"),  # median ~1.0, rounds either side
+    ([1.05, 1.05, 1.05, 1.05, 1.05, 1.05], "faster"),  # no spread: the interval is the value itself
+])
+def test_fps_round_ratio_interval(ratios, verdict):
+    fps = _fps_module()
+    rng = np.random.default_rng(7)
+    b = rng.uniform(100, 300, len(ratios))  # the peer's FPS moves round to round, as on a shared host
+    r = fps.round_ratio({"round_fps": list(b * ratios)}, {"round_fps": list(b)})
+    lo, hi = r["median_ci95"]
+    assert lo <= r["median"] <= hi
+    assert min(ratios) - 1e-9 <= lo and hi <= max(ratios) + 1e-9
+    assert r["verdict"] == verdict
+    assert r == fps.round_ratio({"round_fps": list(b * ratios)}, {"round_fps": list(b)})  # seeded
+    if len(set(ratios)) == 1:
+        assert hi - lo < 1e-9
 
 
 def _fps_module():
