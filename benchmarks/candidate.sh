@@ -2,14 +2,14 @@
 # Judge a training stage against the shipped model and NanoTrack v2 on the same frames, as the stage
 # rules in benchmarks/results/eval/ship_rule_session*.txt ask: export the checkpoint, choose its lost
 # threshold and lost-target search on validation data only (dev/ OPE for the threshold; dev/ with 5
-# restarts, darkened seed 0 and data/synth_night_val for the search), write the int8 recipes (dynamic;
+# restarts, darkened seed 0, data/synth_night_val and data/synth_night_val2 for the search), write the int8 recipes (dynamic;
 # dynamic with the AKTG's MatMuls in fp32; dynamic + static head convolutions), track every report set and print one table per set with the
 # paired difference to the shipped int8 file.
 #
 #   bash benchmarks/candidate.sh baselines [RESULTS]      # the shipped fp32 + int8 files and NanoTrack (once)
 #   bash benchmarks/candidate.sh CKPT NAME [RESULTS]      # files in runs/cand_NAME, table in RESULTS/table_NAME.txt
 #
-# Needs data/dev_night{,_s1,_s2}, data/synth_night_val and data/synth_night_eval (models/build_default.sh
+# Needs data/dev_night{,_s1,_s2}, data/synth_night_val{,2} and data/synth_night_eval (models/build_default.sh
 # writes them). DARK_SEEDS (default "0 1 2": data/dev_night, data/dev_night_sN) and SYNTH_EVAL (default
 # data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen;
 # SHIPPED (default MATrack-edge-d3b-int8) names the shipped int8 file's rows the tables are paired against.
@@ -21,7 +21,7 @@ dev=../shared/data/real/dev
 shipped=${SHIPPED:-MATrack-edge-d3b-int8}
 seeds=${DARK_SEEDS:-0 1 2} synth=${SYNTH_EVAL:-data/synth_night_eval}
 dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
-for d in data/dev_night data/synth_night_val "$synth" $(for sd in $seeds; do dark $sd; done); do
+for d in data/dev_night data/synth_night_val data/synth_night_val2 "$synth" $(for sd in $seeds; do dark $sd; done); do
   [ -d $d ] || { echo "candidate.sh: $d is missing (see models/build_default.sh steps 2-3)" >&2; exit 2; }
 done
 
@@ -68,7 +68,7 @@ python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_
 thr=$(python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev \
       --lost-thresholds 0,0.1,0.2,0.3 --sweep-only --json $out/lost_threshold.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
-arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10
+arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_devr5.json > /dev/null &
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark135 --root data/dev_night \
@@ -76,8 +76,10 @@ python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval.json > /dev/null
 wait
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val2 \
+  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval2.json > /dev/null
 search=$(python benchmarks/choose_lost_search.py devr5=$out/ls_devr5.json dark0=$out/ls_dark0.json \
-         synthval=$out/ls_synthval.json --table $out/lost_search.txt 2>/dev/null)
+         synthval=$out/ls_synthval.json synthval2=$out/ls_synthval2.json --table $out/lost_search.txt 2>/dev/null)
 echo "lost threshold $thr, lost search $search"
 python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \
   --update-band 0.3,0.8 --lost-search ${search//:/,}

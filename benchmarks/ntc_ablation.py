@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on); "
                                               "a single value is used as it is")
     ap.add_argument("--lost-searches", help="lost-target searches to sweep next, comma-separated "
-                                            "growth:max_scale:delay (1:1:0 = hold still)")
+                                            "growth:max_scale:delay[:reacquire] (1:1:0 = hold still)")
     ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
     ap.add_argument("--restarts", type=int, default=1, help="runs per sequence from later starts (1 = one pass)")
     ap.add_argument("--sweep-only", action="store_true",
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         res["lost_threshold"] = options["lost_threshold"]
     if searches:
         sweep = {ls: run_arm(model, seqs, frames, args.restarts, lost_search=ls, **options)["auc"] for ls in searches}
-        res["lost_search_sweep"] = {f"{k.growth:g}:{k.max_scale:g}:{k.delay}": v for k, v in sweep.items()}
+        res["lost_search_sweep"] = {k.spec(":"): v for k, v in sweep.items()}
         # a tie goes to the narrower, later search
         best = max(sweep, key=lambda k: (sweep[k], -k.max_scale, -k.growth, k.delay))
         options["lost_search"] = best

@@ -46,6 +46,7 @@ mkdir -p results
 matrack-rt darken data/dev_night --dataset otb --root "$dev" --seed 0
 for sd in 1 2; do matrack-rt darken data/dev_night_s$sd --dataset otb --root "$dev" --seed $sd; done
 matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds mixed --first-seed 1000
+matrack-rt synth data/synth_night_val2 --sequences 60 --frames 120 --backgrounds mixed --first-seed 3000
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
 bash benchmarks/candidate.sh baselines
 bash benchmarks/candidate.sh $ck rebuild

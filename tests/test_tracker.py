@@ -176,6 +176,26 @@ def test_lost_search_widens_the_region_and_decodes_in_it(lost_search, n_lost, si
     np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
 
 
+@pytest.mark.parametrize("reacquire, delay, peak, n_lost, ok", [
+    (0.0, 0, 0.25, 1, True),    # no re-acquire score: the lost threshold (0.2) alone decides
+    (0.3, 0, 0.25, 1, False),   # widened region: a peak of 0.25 is not enough
+    (0.3, 0, 0.35, 1, True),
+    (0.3, 2, 0.25, 2, True),    # still within the delay: the region is not widened, the threshold decides
+    (0.3, 2, 0.25, 3, False),   # widened now
+])
+def test_lost_search_reacquire_score_applies_only_in_a_widened_region(reacquire, delay, peak, n_lost, ok, rng):
+    found = (peak, (1, 3), (0.25, 0.125), 0.9)
+    t = Tracker(ScriptedBackend([GONE] * n_lost + [found]), hanning=False, lost_threshold=0.2,
+                lost_search=LostSearch(1.5, 3.0, delay, reacquire))
+    f = frame(rng, h=240, w=320)
+    t.init(f, (60, 40, 20, 20))
+    for _ in range(n_lost):
+        t.track(f)
+    r = t.track(f)
+    assert r.ok is ok
+    assert (r.box == (60, 40, 20, 20)) is (not ok)  # a refused peak leaves the box where it was
+
+
 def test_lost_search_defaults_to_the_metadata(rng):
     backend = ScriptedBackend([GONE])
     assert Tracker(backend).lost_search == LostSearch(1.0, 1.0, 0)
@@ -187,6 +207,7 @@ def test_lost_search_defaults_to_the_metadata(rng):
 @pytest.mark.parametrize("kwargs, message", [
     ({"growth": 0.5}, "growth"), ({"max_scale": float("inf")}, "max_scale"), ({"growth": True}, "growth"),
     ({"delay": -1}, "delay"), ({"delay": 1.5}, "delay"),
+    ({"reacquire": -0.1}, "reacquire"), ({"reacquire": 1.0}, "reacquire"), ({"reacquire": True}, "reacquire"),
 ])
 def test_invalid_lost_search(kwargs, message):
     with pytest.raises(ConfigError, match=message):
@@ -196,6 +217,8 @@ def test_invalid_lost_search(kwargs, message):
 @pytest.mark.parametrize("text, sep, expected", [
     ("1.5,3,3", ",", LostSearch(1.5, 3.0, 3)),
     ("1:1:0", ":", LostSearch()),
+    ("1.5,3,10,0.3", ",", LostSearch(1.5, 3.0, 10, 0.3)),
+    ("1.5,3,10,0.3,1", ",", "GROWTH,MAX_SCALE,DELAY"),
     ("1.5,3", ",", "GROWTH,MAX_SCALE,DELAY"),
     ("1.5:3:3", ",", "GROWTH,MAX_SCALE,DELAY"),  # the wrong separator
     ("1.5,3,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),  # delay is a frame count
@@ -207,6 +230,14 @@ def test_lost_search_parse(text, sep, expected):
             LostSearch.parse(text, sep)
     else:
         assert LostSearch.parse(text, sep) == expected
+
+
+@pytest.mark.parametrize("ls, text", [
+    (LostSearch(), "1:1:0"), (LostSearch(1.5, 3.0, 10), "1.5:3:10"), (LostSearch(1.5, 3.0, 10, 0.3), "1.5:3:10:0.3"),
+])
+def test_lost_search_spec_reads_back(ls, text):
+    assert ls.spec(":") == text
+    assert LostSearch.parse(ls.spec(","), ",") == ls
 
 
 def test_ntc_update_rule_band_and_interval(rng):

@@ -30,13 +30,19 @@ _SKIP_PROVIDERS = {"AzureExecutionProvider"}  # remote inference, never a local 
 class LostSearch:
     """How the tracker looks for a lost target (``ok`` False): after ``delay`` lost frames the search
     region grows by ``growth`` per frame, up to ``max_scale`` times its side (DaSiamRPN's
-    local-to-global search). The default searches only where the target was last seen."""
+    local-to-global search). A peak found in a widened region is taken only if its score exceeds
+    ``reacquire`` as well as the lost threshold (ours: a wide region holds more look-alikes, and on
+    real footage a target that only dipped for a frame or two is still near its last box, so a weak
+    far-away peak is more often a look-alike than the target; 0 = the lost threshold alone). The
+    default searches only where the target was last seen."""
 
     growth: float = 1.0
     max_scale: float = 1.0
     delay: int = 0
+    reacquire: float = 0.0
 
     KEYS = ("lost_search_growth", "lost_search_max_scale", "lost_search_delay")
+    REACQUIRE_KEY = "lost_search_reacquire"  # optional: files exported before it have none (= 0)
 
     def __post_init__(self) -> None:
         for name in ("growth", "max_scale"):
@@ -45,19 +51,32 @@ class LostSearch:
                 raise ConfigError(f"LostSearch.{name} must be a finite number >= 1, got {v!r}")
         if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
             raise ConfigError(f"LostSearch.delay must be an int >= 0, got {self.delay!r}")
+        r = self.reacquire
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0:
+            raise ConfigError(f"LostSearch.reacquire must be a score in [0, 1), got {r!r}")
 
     @classmethod
     def parse(cls, text: str, sep: str = ",") -> LostSearch:
-        """``"GROWTH<sep>MAX_SCALE<sep>DELAY"`` (command lines: ``1.5,3,3``; in a list, ``1.5:3:3``)."""
+        """``"GROWTH<sep>MAX_SCALE<sep>DELAY[<sep>REACQUIRE]"`` (command lines: ``1.5,3,3`` or
+        ``1.5,3,3,0.3``; in a list, ``1.5:3:3``)."""
         try:
-            growth, max_scale, delay = text.split(sep)
-            values = float(growth), float(max_scale), int(delay)
+            parts = text.split(sep)
+            if len(parts) not in (3, 4):
+                raise ValueError(text)
+            values = float(parts[0]), float(parts[1]), int(parts[2]), *(float(v) for v in parts[3:])
         except ValueError as exc:
-            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY (e.g. 1.5{sep}3{sep}3), got {text!r}") from exc
+            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY[{sep}REACQUIRE] (e.g. 1.5{sep}3{sep}3), "
+                              f"got {text!r}") from exc
         return cls(*values)  # range checks in __post_init__
 
+    def spec(self, sep: str = ":") -> str:
+        """The text :meth:`parse` reads back (the re-acquire score only when it is set)."""
+        parts = [f"{self.growth:g}", f"{self.max_scale:g}", str(self.delay)] + ([f"{self.reacquire:g}"] if self.reacquire else [])
+        return sep.join(parts)
+
     def to_props(self) -> dict[str, str]:
-        return {f"matrack_rt.{k}": repr(v) for k, v in zip(self.KEYS, (self.growth, self.max_scale, self.delay))}
+        props = {f"matrack_rt.{k}": repr(v) for k, v in zip(self.KEYS, (self.growth, self.max_scale, self.delay))}
+        return props | {f"matrack_rt.{self.REACQUIRE_KEY}": repr(float(self.reacquire))}
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> LostSearch | None:
@@ -69,7 +88,8 @@ class LostSearch:
         if not all(present):
             raise ValueError(f"{keys[present.index(False)]} is missing beside {keys[present.index(True)]}")
         try:
-            return cls(float(props[keys[0]]), float(props[keys[1]]), int(props[keys[2]]))
+            return cls(float(props[keys[0]]), float(props[keys[1]]), int(props[keys[2]]),
+                       float(props.get(f"matrack_rt.{cls.REACQUIRE_KEY}", "0")))
         except ConfigError as exc:
             raise ValueError(str(exc)) from exc
 

@@ -175,8 +175,9 @@ class Tracker:
             metadata, else 0.2). While lost, the box stays where it was.
         lost_search: a :class:`LostSearch`: after ``delay`` lost frames the search region grows by
             ``growth`` per lost frame up to ``max_scale`` times its side, so a target that moved on
-            is found again (DaSiamRPN's local-to-global search). Default: the model's metadata,
-            else ``LostSearch()`` = search only where the target was last seen.
+            is found again (DaSiamRPN's local-to-global search); a peak in a widened region must
+            also score above ``reacquire``. Default: the model's metadata, else ``LostSearch()`` =
+            search only where the target was last seen.
         clip_margin: px of the box kept inside the frame when clipping (OSTrack: 10).
     """
 
@@ -261,7 +262,7 @@ class Tracker:
         # dropping it there let look-alikes far from the last box win more often
         box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
         index = st.frame_index + 1
-        ok = score > self.lost_threshold
+        ok = score > self.lost_threshold and (widen == 1.0 or score > ls.reacquire)
         new_box = st.box
         if ok:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
