@@ -1,5 +1,6 @@
 #!/usr/bin/env python
-"""Markdown tables for the README and the model card from a ``benchmarks/fps.py --json`` file.
+"""Markdown tables for the README and the model card from a ``benchmarks/fps.py --json`` file,
+with every row's by-round ratio to NanoTrack, its 95% interval and verdict (``fps.round_ratio``).
 
     python benchmarks/tables.py benchmarks/results/fps_cpu.json
 """
@@ -9,6 +10,9 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fps import round_ratio  # noqa: E402  (one home for the by-round ratio and its interval)
 
 
 def main(path: str) -> int:
@@ -32,6 +36,15 @@ def main(path: str) -> int:
         print(f"| {p['name']} | OpenCV DNN | - | {p['fps']:.1f} | {p['p50_ms']:.2f} | {p['p90_ms']:.2f} | {p['p99_ms']:.2f} | | | | | |")
     if rep.get("ratios"):
         print("\nRatios (same run): " + ", ".join(f"{k} = {v:.2f}x" for k, v in rep["ratios"].items()))
+    peer = rep.get("peer") or {}
+    if peer.get("round_fps"):
+        print(f"\n| row vs {peer['name']}, by round | median | 95% interval | verdict |\n|---|---|---|---|")
+        for r in rep["results"]:
+            rr = round_ratio(r, peer) if r.get("round_fps") else {}
+            if "median_ci95" in rr:
+                lo, hi = rr["median_ci95"]
+                print(f"| {r['variant']} {r.get('precision', '')} threads {r['threads']} spin {r.get('spin', True)} | "
+                      f"{rr['median']:.2f}x | {lo:.2f}-{hi:.2f} | {rr['verdict']} |")
     if rep.get("drift"):
         print("\n| variant | AUC | P | P_norm | held-out sequences |\n|---|---|---|---|---|")
         for v, d in rep["drift"].items():

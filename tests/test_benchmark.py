@@ -350,3 +350,24 @@ def test_engine_drift_refuses_bad_arguments(argv, message, capsys):
     with pytest.raises(SystemExit):
         _load_script("engine_drift").main(argv)
     assert message in capsys.readouterr().err
+
+
+def test_tables_prints_each_rows_interval_against_the_peer(tmp_path):
+    row = {"provider": "CPUExecutionProvider", "fps": 200.0, "p50_ms": 5.0, "p90_ms": 6.0, "p99_ms": 7.0,
+           "graph1_ms": 4.0, "ntc_ms": 0.1, "crop_ms": 0.02, "decode_ms": 0.01, "outside_sessions_fraction": 0.1}
+    peer_rounds = [150.0, 250.0, 180.0, 220.0, 160.0, 240.0]
+    rep = {
+        "machine": {"cpu": "test", "cores": 2, "onnxruntime": "x"}, "source": "clip", "frames": 60, "warmup": 5,
+        "results": [
+            row | {"variant": "int8", "precision": "int8-dynamic", "threads": 1, "round_fps": [1.3 * f for f in peer_rounds]},
+            row | {"variant": "fp32", "precision": "fp32", "threads": 1, "round_fps": [0.7 * f for f in peer_rounds]},
+        ],
+        "peer": {"name": "NanoTrack", "fps": 200.0, "p50_ms": 5.0, "p90_ms": 6.0, "p99_ms": 7.0, "round_fps": peer_rounds},
+    }
+    path = tmp_path / "fps.json"
+    path.write_text(json.dumps(rep))
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tables.py"), str(path)],
+                         capture_output=True, text=True, check=True).stdout
+    lines = {ln.split(" |")[0].strip("| "): ln for ln in out.splitlines() if "threads 1 spin" in ln}
+    assert "1.30x" in lines["int8 int8-dynamic threads 1 spin True"] and "faster" in lines["int8 int8-dynamic threads 1 spin True"]
+    assert "0.70x" in lines["fp32 fp32 threads 1 spin True"] and "slower" in lines["fp32 fp32 threads 1 spin True"]
