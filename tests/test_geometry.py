@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from matrack_rt.geometry import (
-    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
+    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, scan_centres,
 )
 
 
@@ -111,3 +111,30 @@ def test_cxcywh_to_xywh():
 ])
 def test_lost_search_scale(lost_frames, growth, max_scale, expected):
     assert lost_search_scale(lost_frames, growth, max_scale) == pytest.approx(expected, abs=1e-12)
+
+
+@pytest.mark.parametrize("width, height, side, overlap, expected", [
+    (480, 360, 240, 0.25, [(x, y) for y in (120, 240) for x in (120, 240, 360)]),
+    (100, 50, 200, 0.25, [(50, 25)]),                  # one region covers the frame
+    (300, 100, 100, 0.0, [(50, 50), (150, 50), (250, 50)]),  # exact fit, no overlap
+    (301, 100, 100, 0.0, [(50, 50), (117, 50), (184, 50), (251, 50)]),  # one px more: one region more
+])
+def test_scan_centres(width, height, side, overlap, expected):
+    got = scan_centres(width, height, side, overlap)
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("width, height, side, overlap", [(480, 360, 80, 0.25), (640, 480, 137.5, 0.5), (50, 400, 30, 0.1)])
+def test_scan_centres_cover_the_frame(width, height, side, overlap):
+    c = np.array(scan_centres(width, height, side, overlap))
+    for axis, n in ((0, width), (1, height)):
+        v = np.unique(c[:, axis])
+        assert v[0] - side / 2 <= 0 + 1e-9 and v[-1] + side / 2 >= n - 1e-9  # edges reached
+        assert np.all(np.diff(v) <= side * (1 - overlap) + 1e-9)             # neighbours overlap as asked
+    assert len(c) == len(np.unique(c[:, 0])) * len(np.unique(c[:, 1]))
+
+
+@pytest.mark.parametrize("side, overlap", [(0, 0.25), (-5, 0.25), (80, 1.0), (80, -0.1)])
+def test_scan_centres_rejects(side, overlap):
+    with pytest.raises(ValueError):
+        scan_centres(480, 360, side, overlap)

@@ -196,6 +196,41 @@ def test_lost_search_reacquire_score_applies_only_in_a_widened_region(reacquire,
     assert (r.box == (60, 40, 20, 20)) is (not ok)  # a refused peak leaves the box where it was
 
 
+@pytest.mark.parametrize("n_lost, centre", [
+    (1, (70.0, 50.0)),        # before `scan` lost frames: the region of the held box
+    (2, (40.0, 40.0)),        # then the grid over the 320 x 240 frame (80 px regions: 5 x 4 places), row by row
+    (3, (100.0, 40.0)),
+    (7, (40.0, 40 + 160 / 3)),  # second row
+    (22, (40.0, 40.0)),       # 20 places visited: round again
+])
+def test_lost_search_scan_visits_a_grid_over_the_frame(n_lost, centre, rng):
+    found = (0.9, (1, 3), (0.25, 0.125), 0.9)
+    t = Tracker(ScriptedBackend([GONE] * n_lost + [found]), hanning=False, lost_threshold=0.2,
+                lost_search=LostSearch(1.0, 1.0, 0, 0.3, 2))
+    f = frame(rng, h=240, w=320)
+    t.init(f, (60, 40, 20, 20))
+    for _ in range(n_lost):
+        assert not t.track(f).ok
+    r = t.track(f)
+    side = 80.0
+    cx = centre[0] - side / 2 + (3 + 0.5) / 4 * side
+    cy = centre[1] - side / 2 + (1 + 0.5) / 4 * side
+    w, h = 0.25 * side, 0.125 * side
+    assert r.ok
+    np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
+
+
+def test_lost_search_scan_needs_the_reacquire_score(rng):
+    weak = (0.25, (1, 3), (0.25, 0.125), 0.9)  # above the lost threshold, below reacquire
+    t = Tracker(ScriptedBackend([GONE, GONE, weak]), hanning=False, lost_threshold=0.2,
+                lost_search=LostSearch(1.0, 1.0, 0, 0.3, 2))
+    f = frame(rng, h=240, w=320)
+    t.init(f, (60, 40, 20, 20))
+    t.track(f), t.track(f)
+    r = t.track(f)
+    assert not r.ok and r.box == (60, 40, 20, 20)
+
+
 def test_lost_search_defaults_to_the_metadata(rng):
     backend = ScriptedBackend([GONE])
     assert Tracker(backend).lost_search == LostSearch(1.0, 1.0, 0)
@@ -208,6 +243,7 @@ def test_lost_search_defaults_to_the_metadata(rng):
     ({"growth": 0.5}, "growth"), ({"max_scale": float("inf")}, "max_scale"), ({"growth": True}, "growth"),
     ({"delay": -1}, "delay"), ({"delay": 1.5}, "delay"),
     ({"reacquire": -0.1}, "reacquire"), ({"reacquire": 1.0}, "reacquire"), ({"reacquire": True}, "reacquire"),
+    ({"scan": -1}, "scan"), ({"scan": 2.5}, "scan"),
 ])
 def test_invalid_lost_search(kwargs, message):
     with pytest.raises(ConfigError, match=message):
@@ -218,7 +254,9 @@ def test_invalid_lost_search(kwargs, message):
     ("1.5,3,3", ",", LostSearch(1.5, 3.0, 3)),
     ("1:1:0", ":", LostSearch()),
     ("1.5,3,10,0.3", ",", LostSearch(1.5, 3.0, 10, 0.3)),
-    ("1.5,3,10,0.3,1", ",", "GROWTH,MAX_SCALE,DELAY"),
+    ("1.5,3,10,0.3,20", ",", LostSearch(1.5, 3.0, 10, 0.3, 20)),
+    ("1.5,3,10,0.3,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),
+    ("1.5,3,10,0.3,20,1", ",", "GROWTH,MAX_SCALE,DELAY"),
     ("1.5,3", ",", "GROWTH,MAX_SCALE,DELAY"),
     ("1.5:3:3", ",", "GROWTH,MAX_SCALE,DELAY"),  # the wrong separator
     ("1.5,3,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),  # delay is a frame count
@@ -234,6 +272,7 @@ def test_lost_search_parse(text, sep, expected):
 
 @pytest.mark.parametrize("ls, text", [
     (LostSearch(), "1:1:0"), (LostSearch(1.5, 3.0, 10), "1.5:3:10"), (LostSearch(1.5, 3.0, 10, 0.3), "1.5:3:10:0.3"),
+    (LostSearch(1.5, 3.0, 10, 0.0, 20), "1.5:3:10:0:20"), (LostSearch(1.5, 3.0, 10, 0.3, 20), "1.5:3:10:0.3:20"),
 ])
 def test_lost_search_spec_reads_back(ls, text):
     assert ls.spec(":") == text

@@ -56,6 +56,23 @@ def lost_search_scale(lost_frames: int, growth: float, max_scale: float) -> floa
     return min(growth**n, max_scale)
 
 
+def scan_centres(width: int, height: int, side: float, overlap: float = 0.25) -> list[tuple[float, float]]:
+    """Centres of square regions of ``side`` px that tile a ``width`` x ``height`` frame row by row,
+    neighbours overlapping by ``overlap`` of a side (one centre on an axis the side already covers).
+    The tracker's global search for a lost target visits one region per frame (ours; DaSiamRPN
+    searches the whole frame at once, which costs a frame's worth of crops every frame)."""
+    if side <= 0 or not 0 <= overlap < 1:
+        raise ValueError(f"side must be > 0 and overlap in [0, 1), got {side}, {overlap}")
+
+    def axis(n: int) -> list[float]:
+        if side >= n:
+            return [n / 2]
+        k = math.ceil((n - side) / (side * (1 - overlap)) - 1e-9) + 1
+        return [float(v) for v in np.linspace(side / 2, n - side / 2, k)]
+
+    return [(x, y) for y in axis(height) for x in axis(width)]
+
+
 def crop(frame: np.ndarray, info: CropInfo, border_value: int = 0) -> np.ndarray:
     """Crop + pad + resize in one ``cv2.warpAffine`` (pixel-centre convention of ``cv2.resize``).
 

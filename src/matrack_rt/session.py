@@ -33,16 +33,21 @@ class LostSearch:
     local-to-global search). A peak found in a widened region is taken only if its score exceeds
     ``reacquire`` as well as the lost threshold (ours: a wide region holds more look-alikes, and on
     real footage a target that only dipped for a frame or two is still near its last box, so a weak
-    far-away peak is more often a look-alike than the target; 0 = the lost threshold alone). The
+    far-away peak is more often a look-alike than the target; 0 = the lost threshold alone). After
+    ``scan`` lost frames (0 = never) the widest region steps across the whole frame instead, one
+    region per frame (:func:`~matrack_rt.geometry.scan_centres`), so a target that left the frame
+    and came back elsewhere is found again (ours: DaSiamRPN's global search spread over frames). The
     default searches only where the target was last seen."""
 
     growth: float = 1.0
     max_scale: float = 1.0
     delay: int = 0
     reacquire: float = 0.0
+    scan: int = 0
 
     KEYS = ("lost_search_growth", "lost_search_max_scale", "lost_search_delay")
-    REACQUIRE_KEY = "lost_search_reacquire"  # optional: files exported before it have none (= 0)
+    # optional keys: files exported before them have none (= 0)
+    REACQUIRE_KEY, SCAN_KEY = "lost_search_reacquire", "lost_search_scan"
 
     def __post_init__(self) -> None:
         for name in ("growth", "max_scale"):
@@ -54,29 +59,38 @@ class LostSearch:
         r = self.reacquire
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0:
             raise ConfigError(f"LostSearch.reacquire must be a score in [0, 1), got {r!r}")
+        if isinstance(self.scan, bool) or not isinstance(self.scan, int) or self.scan < 0:
+            raise ConfigError(f"LostSearch.scan must be an int >= 0 (lost frames before the frame is scanned; "
+                              f"0 = never), got {self.scan!r}")
 
     @classmethod
     def parse(cls, text: str, sep: str = ",") -> LostSearch:
-        """``"GROWTH<sep>MAX_SCALE<sep>DELAY[<sep>REACQUIRE]"`` (command lines: ``1.5,3,3`` or
-        ``1.5,3,3,0.3``; in a list, ``1.5:3:3``)."""
+        """``"GROWTH<sep>MAX_SCALE<sep>DELAY[<sep>REACQUIRE[<sep>SCAN]]"`` (command lines: ``1.5,3,3``,
+        ``1.5,3,3,0.3`` or ``1.5,3,3,0.3,20``; in a list, ``1.5:3:3``)."""
         try:
             parts = text.split(sep)
-            if len(parts) not in (3, 4):
+            if len(parts) not in (3, 4, 5):
                 raise ValueError(text)
-            values = float(parts[0]), float(parts[1]), int(parts[2]), *(float(v) for v in parts[3:])
+            values = (float(parts[0]), float(parts[1]), int(parts[2]), *(float(v) for v in parts[3:4]),
+                      *(int(v) for v in parts[4:]))
         except ValueError as exc:
-            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY[{sep}REACQUIRE] (e.g. 1.5{sep}3{sep}3), "
-                              f"got {text!r}") from exc
+            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY[{sep}REACQUIRE[{sep}SCAN]] "
+                              f"(e.g. 1.5{sep}3{sep}3), got {text!r}") from exc
         return cls(*values)  # range checks in __post_init__
 
     def spec(self, sep: str = ":") -> str:
-        """The text :meth:`parse` reads back (the re-acquire score only when it is set)."""
-        parts = [f"{self.growth:g}", f"{self.max_scale:g}", str(self.delay)] + ([f"{self.reacquire:g}"] if self.reacquire else [])
+        """The text :meth:`parse` reads back (the optional fields only when they are set)."""
+        parts = [f"{self.growth:g}", f"{self.max_scale:g}", str(self.delay)]
+        if self.reacquire or self.scan:
+            parts.append(f"{self.reacquire:g}")
+        if self.scan:
+            parts.append(str(self.scan))
         return sep.join(parts)
 
     def to_props(self) -> dict[str, str]:
         props = {f"matrack_rt.{k}": repr(v) for k, v in zip(self.KEYS, (self.growth, self.max_scale, self.delay))}
-        return props | {f"matrack_rt.{self.REACQUIRE_KEY}": repr(float(self.reacquire))}
+        return props | {f"matrack_rt.{self.REACQUIRE_KEY}": repr(float(self.reacquire)),
+                        f"matrack_rt.{self.SCAN_KEY}": repr(int(self.scan))}
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> LostSearch | None:
@@ -89,7 +103,8 @@ class LostSearch:
             raise ValueError(f"{keys[present.index(False)]} is missing beside {keys[present.index(True)]}")
         try:
             return cls(float(props[keys[0]]), float(props[keys[1]]), int(props[keys[2]]),
-                       float(props.get(f"matrack_rt.{cls.REACQUIRE_KEY}", "0")))
+                       float(props.get(f"matrack_rt.{cls.REACQUIRE_KEY}", "0")),
+                       int(props.get(f"matrack_rt.{cls.SCAN_KEY}", "0")))
         except ConfigError as exc:
             raise ValueError(str(exc)) from exc
 

@@ -27,7 +27,8 @@ from .errors import (
     NotInitializedError,
 )
 from .geometry import (
-    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, rect_from_box,
+    CropInfo, clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
+    rect_from_box, scan_centres,
 )
 from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
 
@@ -176,8 +177,9 @@ class Tracker:
         lost_search: a :class:`LostSearch`: after ``delay`` lost frames the search region grows by
             ``growth`` per lost frame up to ``max_scale`` times its side, so a target that moved on
             is found again (DaSiamRPN's local-to-global search); a peak in a widened region must
-            also score above ``reacquire``. Default: the model's metadata, else ``LostSearch()`` =
-            search only where the target was last seen.
+            also score above ``reacquire``; after ``scan`` lost frames the widest region visits a
+            grid over the frame, one place per frame. Default: the model's metadata, else
+            ``LostSearch()`` = search only where the target was last seen.
         clip_margin: px of the box kept inside the frame when clipping (OSTrack: 10).
     """
 
@@ -254,15 +256,23 @@ class Tracker:
             )
         m = self._meta
         ls = self.lost_search
-        widen = lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
+        scanning = ls.scan > 0 and st.lost_frames >= ls.scan
+        widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
         info = crop_info(st.box, m.search_factor * widen, m.search_size, round(m.search_min_side * widen))
+        window = self.window
+        if scanning:  # the widest region, moved to the next place of a grid over the frame
+            side = m.search_size / info.scale
+            centres = scan_centres(st.frame_shape[1], st.frame_shape[0], side)
+            cx, cy = centres[(st.lost_frames - ls.scan) % len(centres)]
+            info = CropInfo(cx - side / 2, cy - side / 2, info.scale, info.out_size)
+            window = None  # no prior on where in a scanned region the target reappears
         search = crop(img, info)[None]
         out = self.model.run_graph1(st.template_tokens, search)
         # the window stays on a widened region: measured on dev/ and a synthetic validation set,
         # dropping it there let look-alikes far from the last box win more often
-        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
+        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], window)
         index = st.frame_index + 1
-        ok = score > self.lost_threshold and (widen == 1.0 or score > ls.reacquire)
+        ok = score > self.lost_threshold and ((widen == 1.0 and not scanning) or score > ls.reacquire)
         new_box = st.box
         if ok:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
