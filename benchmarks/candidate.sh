@@ -68,16 +68,16 @@ python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_
 thr=$(python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev \
       --lost-thresholds 0,0.1,0.2,0.3 --sweep-only --json $out/lost_threshold.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
-arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3
+arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_devr5.json > /dev/null &
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark135 --root data/dev_night \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_dark0.json > /dev/null
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val2 \
+  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval2.json > /dev/null &
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval.json > /dev/null
 wait
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val2 \
-  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval2.json > /dev/null
 search=$(python benchmarks/choose_lost_search.py devr5=$out/ls_devr5.json dark0=$out/ls_dark0.json \
          synthval=$out/ls_synthval.json synthval2=$out/ls_synthval2.json --table $out/lost_search.txt 2>/dev/null)
 echo "lost threshold $thr, lost search $search"

@@ -2,7 +2,7 @@
 """Choose a model's lost-target search from ``ntc_ablation.py --lost-searches --sweep-only`` reports on
 validation sets (ship_rule_session6.txt rule 1): the arm with the best mean AUC over the sets, among the
 arms whose score on the guard set (dev/ with restarts: the steadiest read) is within ``--tolerance`` of
-holding still (1:1:0). Prints the chosen arm (growth:max_scale:delay[:reacquire]) and writes the table.
+holding still (1:1:0). Prints the chosen arm (growth:max_scale:delay[:reacquire[:scan]]) and writes the table.
 
     python benchmarks/choose_lost_search.py devr5=a.json dark0=b.json synthval=c.json \
         [--guard devr5] [--tolerance 1.0] [--table out.txt]

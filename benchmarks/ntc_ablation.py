@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lost-thresholds", help="comma-separated thresholds to sweep first (updates on); "
                                               "a single value is used as it is")
     ap.add_argument("--lost-searches", help="lost-target searches to sweep next, comma-separated "
-                                            "growth:max_scale:delay[:reacquire] (1:1:0 = hold still)")
+                                            "growth:max_scale:delay[:reacquire[:scan]] (1:1:0 = hold still)")
     ap.add_argument("--bands", help="more update bands to try, comma-separated low:high (e.g. 0.9:1,0.95:1)")
     ap.add_argument("--restarts", type=int, default=1, help="runs per sequence from later starts (1 = one pass)")
     ap.add_argument("--sweep-only", action="store_true",

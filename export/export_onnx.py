@@ -37,8 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset, 17..20")
     ap.add_argument("--save-checkpoint", action="store_true", help="also write the checkpoint exported from")
     ap.add_argument("--lost-threshold", type=float, help="recommended lost-target score threshold to store")
-    ap.add_argument("--lost-search", help="recommended lost-target search GROWTH,MAX_SCALE,DELAY[,REACQUIRE] to store "
-                                          "(matrack_rt.LostSearch)")
+    ap.add_argument("--lost-search", help="recommended lost-target search to store: "
+                                          "GROWTH,MAX_SCALE,DELAY[,REACQUIRE[,SCAN]] (matrack_rt.LostSearch)")
     ap.add_argument("--update-band", help="NTC update band LOW,HIGH the graphs recommend (default: the config's)")
     args = ap.parse_args(argv)
 

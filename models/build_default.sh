@@ -31,9 +31,11 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 #     comments record them)
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
-#     first two blocks, fine-tuned (configs/edge_d2n.toml resumes from checkpoints/edge_d2n.pt, now the
-#     step-24,600 compact; from stage a instead, first `python -m matrack_rt.train --compact
-#     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records)
+#     first two blocks, fine-tuned. checkpoints/edge_d2n.pt is the shipped step-24,600 compact; the config
+#     now resumes the line from session 13's stage (checkpoints/edge_d2n_s13.pt, not shipped): for the
+#     shipped files set resume_from = "checkpoints/edge_d2n.pt" and steps = 24600 (the NTC stage retrains);
+#     from stage a instead, first `python -m matrack_rt.train --compact runs/edge_d3n/final.pt
+#     checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records)
 until [ -f runs/edge_d2n/final.pt ]; do python -m matrack_rt.train configs/edge_d2n.toml; done
 ck=runs/edge_d2n/final.pt
 
@@ -54,8 +56,8 @@ mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   
 for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
   cp runs/cand_rebuild/$f models/$f
 done
-# the shipped int8 recipe (session 11): the AKTG's small MatMuls in fp32 (closer to fp32, as fast)
-python export/quantize.py models/matrack_edge.onnx --int8-dynamic --fp32-gates
+# the shipped int8 recipe (session 12): every weight MatMul dynamic int8, as candidate.sh wrote it above
+# (for session 11's 3-block files it was `--fp32-gates`; README deviation 24)
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
 python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32
 python -m matrack_rt.train --compact $ck checkpoints/edge_d2n.pt
