@@ -32,7 +32,7 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
 #     first two blocks, fine-tuned. checkpoints/edge_d2n.pt is the shipped step-24,600 compact; the config
-#     now resumes the line from session 13's stage (checkpoints/edge_d2n_s13.pt, not shipped): for the
+#     now resumes the line from session 13's stages (checkpoints/edge_d2n_s13b.pt, not shipped): for the
 #     shipped files set resume_from = "checkpoints/edge_d2n.pt" and steps = 24600 (the NTC stage retrains);
 #     from stage a instead, first `python -m matrack_rt.train --compact runs/edge_d3n/final.pt
 #     checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records)
