@@ -30,7 +30,7 @@ def drift(reports: dict, int8: str, fp32: str) -> dict[str, float]:
 
 def pick_recipe(reports: dict, fp32: str) -> str:
     """Rule 2: the recipe whose |drift| is within the bound on both sets, in this order: the AKTG in
-    fp32 (the shipped recipe since session 11), all MatMuls dynamic, the static head; else the one with
+    fp32 (session 11's shipped recipe), all MatMuls dynamic (session 12's), the static head; else the one with
     the smaller largest |drift|."""
     recipes = [f"{fp32}-int8gates", f"{fp32}-int8", f"{fp32}-int8head"]
     worst = {r: max(abs(v) for v in drift(reports, r, fp32).values()) for r in recipes if r in reports["dev"]}

@@ -10,7 +10,7 @@ Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and
   (QLinearConv, calibrated as for ``.int8s``; a dynamic ConvInteger head measured slower); with
   ``--fp32-gates`` the AKTG's small MatMuls (its local, gate and classifier MLPs, 18 of graph 1's 33
   weight MatMuls with 64-wide inputs) stay fp32 and only the block and MHB projections go int8
-  (the shipped recipe since session 11: closer to fp32, as fast);
+  (session 11's shipped recipe; since session 12 the shipped file quantizes every MatMul);
 - ``<stem>.int8h.onnx``: hybrid int8: the MatMuls dynamic as in ``.int8``, and the stem's
   convolutions (``/patch_embed/``) static int8 (QLinearConv: uint8 activations, per-channel int8
   weights), their activation ranges calibrated as for ``.int8s``; the head's convolutions stay fp32;

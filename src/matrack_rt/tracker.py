@@ -27,8 +27,8 @@ from .errors import (
     NotInitializedError,
 )
 from .geometry import (
-    CropInfo, clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
-    rect_from_box, scan_centres,
+    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, rect_from_box,
+    scan_centres,
 )
 from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
 
@@ -259,20 +259,21 @@ class Tracker:
         scanning = ls.scan > 0 and st.lost_frames >= ls.scan
         widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
         info = crop_info(st.box, m.search_factor * widen, m.search_size, round(m.search_min_side * widen))
+        # the window stays on a widened region: measured on dev/ and a synthetic validation set,
+        # dropping it there let look-alikes far from the last box win more often
         window = self.window
         if scanning:  # the widest region, moved to the next place of a grid over the frame
             side = m.search_size / info.scale
             centres = scan_centres(st.frame_shape[1], st.frame_shape[0], side)
             cx, cy = centres[(st.lost_frames - ls.scan) % len(centres)]
-            info = CropInfo(cx - side / 2, cy - side / 2, info.scale, info.out_size)
+            info = replace(info, x0=cx - side / 2, y0=cy - side / 2)
             window = None  # no prior on where in a scanned region the target reappears
         search = crop(img, info)[None]
         out = self.model.run_graph1(st.template_tokens, search)
-        # the window stays on a widened region: measured on dev/ and a synthetic validation set,
-        # dropping it there let look-alikes far from the last box win more often
         box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], window)
         index = st.frame_index + 1
-        ok = score > self.lost_threshold and ((widen == 1.0 and not scanning) or score > ls.reacquire)
+        beyond_last_region = scanning or widen > 1.0
+        ok = score > self.lost_threshold and (not beyond_last_region or score > ls.reacquire)
         new_box = st.box
         if ok:
             in_crop = cxcywh_to_xywh(box_n * m.search_size)
