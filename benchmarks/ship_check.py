@@ -3,10 +3,13 @@
 the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json``, each made with
 ``--against`` the shipped int8 file). Speed (rule (v)) is a separate fps.py run.
 
-    python benchmarks/ship_check.py results/candidates --name d3n10 [--shipped NAME] [--json out.json]
+    python benchmarks/ship_check.py results/candidates --name d3n10 [--shipped NAME] [--drift-sets dev,synth]
+                                    [--json out.json]
 
 ``--shipped`` names the shipped int8 file's result folder the reports were made ``--against`` (default
-MATrack-edge-d3b-int8; candidate.sh takes the same name from ``SHIPPED``).
+MATrack-edge-d3b-int8; candidate.sh takes the same name from ``SHIPPED``). ``--drift-sets`` names the
+sets issue 10's drift is read on (default dev/ one pass and synthetic; ``dev_r5,synth`` reads dev/ with
+5 restarts, the steadier read session 14's rules take: one pass over 7 sequences is chaotic).
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
 MatMuls in fp32, or ``-int8head``) it judged.
@@ -21,27 +24,33 @@ from pathlib import Path
 
 SHIPPED, PEER = "MATrack-edge-d3b-int8", "NanoTrackV2"
 DEV_FLOOR, DRIFT_BOUND, SE_FACTOR, TOGETHER_FLOOR = 0.55, 0.01, 2.0, -0.005
+DRIFT_SETS = ("dev", "synth")
 
 
-def drift(reports: dict, int8: str, fp32: str) -> dict[str, float]:
-    """int8 minus fp32 AUC on dev/ OPE and synthetic (issue 10's drift)."""
-    return {s: reports[s][int8]["auc"] - reports[s][fp32]["auc"] for s in ("dev", "synth")}
+def drift(reports: dict, int8: str, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) -> dict[str, float]:
+    """int8 minus fp32 AUC on ``sets`` (issue 10's drift)."""
+    return {s: reports[s][int8]["auc"] - reports[s][fp32]["auc"] for s in sets}
 
 
-def pick_recipe(reports: dict, fp32: str) -> str:
-    """Rule 2: the recipe whose |drift| is within the bound on both sets, in this order: the AKTG in
+def pick_recipe(reports: dict, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) -> str:
+    """Rule 2: the recipe whose |drift| is within the bound on every drift set, in this order: the AKTG in
     fp32 (session 11's shipped recipe), all MatMuls dynamic (session 12's), the static head; else the one with
     the smaller largest |drift|."""
     recipes = [f"{fp32}-int8gates", f"{fp32}-int8", f"{fp32}-int8head"]
-    worst = {r: max(abs(v) for v in drift(reports, r, fp32).values()) for r in recipes if r in reports["dev"]}
+    worst = {r: max(abs(v) for v in drift(reports, r, fp32, sets).values()) for r in recipes if r in reports["dev"]}
     within = [r for r in worst if worst[r] <= DRIFT_BOUND]
     return within[0] if within else min(worst, key=worst.get)
 
 
-def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED) -> dict:
+def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED,
+          drift_sets: tuple[str, ...] = DRIFT_SETS) -> dict:
     """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets (the first
-    takes darkened seed 0's place) and synth. Returns each rule's figures and verdict."""
-    cand = pick_recipe(reports, fp32)
+    takes darkened seed 0's place) and synth; the drift is read on ``drift_sets``. Returns each rule's
+    figures and verdict."""
+    unknown = [s for s in drift_sets if s not in reports]
+    if unknown or not drift_sets:
+        raise ValueError(f"drift sets {list(drift_sets)}: expected some of {sorted(reports)}")
+    cand = pick_recipe(reports, fp32, drift_sets)
     auc = {s: reports[s][cand]["auc"] for s in reports}
     peer = {s: reports[s][PEER]["auc"] for s in reports}
     paired = {s: reports[s][cand]["paired"] for s in reports}
@@ -54,7 +63,7 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     beyond_noise = {s: p["mean"] > -SE_FACTOR * p["sem"] for s, p in paired.items()}
     dark_gap = sum(paired[s]["mean"] for s in dark_sets) / len(dark_sets)
     together = (paired["dev"]["mean"] + paired["dev_r5"]["mean"] + dark_gap + paired["synth"]["mean"]) / 4
-    d = drift(reports, cand, fp32)
+    d = drift(reports, cand, fp32, drift_sets)
     rules = {"i_floors": all(floors.values()), "ii_no_set_worse_beyond_noise": all(beyond_noise.values()),
              "iii_together_no_worse": together >= TOGETHER_FLOOR,
              "iv_drift_within_bound": all(abs(v) <= DRIFT_BOUND for v in d.values())}
@@ -68,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("results", help="the RESULTS folder of candidate.sh")
     ap.add_argument("--name", required=True, help="the NAME given to candidate.sh")
     ap.add_argument("--shipped", default=SHIPPED, help="the shipped int8 file's result name")
+    ap.add_argument("--drift-sets", default=",".join(DRIFT_SETS),
+                    help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dark_sN, synth)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     res = Path(args.results)
@@ -78,10 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     if missing or not dark_sets:
         ap.error(f"{res}: missing report_{args.name}_<set>.json for {sorted(missing) or 'the darkened sets'}")
     try:
-        out = judge(reports, f"MATrack-{args.name}", dark_sets, args.shipped)
+        out = judge(reports, f"MATrack-{args.name}", dark_sets, args.shipped,
+                    tuple(s for s in args.drift_sets.split(",") if s))
     except (KeyError, ValueError) as exc:
         ap.error(f"{res}: {exc}")
-    print(f"recipe {out['recipe']}  (drift dev {100 * out['drift']['dev']:+.1f}, synth {100 * out['drift']['synth']:+.1f})")
+    print(f"recipe {out['recipe']}  (drift " + ", ".join(f"{s} {100 * v:+.1f}" for s, v in out["drift"].items()) + ")")
     for s, p in out["paired"].items():
         print(f"{s:8s} AUC {100 * out['auc'][s]:5.1f} (NanoTrack {100 * out['peer_auc'][s]:5.1f})  vs shipped "
               f"{100 * p['mean']:+5.1f} ± {100 * p['sem']:.1f}  {'ok' if out['beyond_noise'][s] else 'WORSE'}")

@@ -20,11 +20,22 @@ Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and
 - ``<stem>.fp16.onnx``: fp16 weights via ``onnxruntime.transformers.float16`` with fp32/uint8 I/O
   (on a CPU this halves the file, not the time).
 The NTC graph is tiny and stays fp32 in every variant.
+
+    python export/quantize.py MODEL.onnx --fidelity VARIANT.onnx [VARIANT.onnx ...] [--calib-frames N]
+                              [--calib-dataset otb --calib-root DIR] [--fidelity-seed S] [--json out.json]
+
+compares variants with the fp32 graph crop by crop instead of writing one: every variant runs graph 1 on
+the same recorded crops (``calibration_crops``) and its decoded box is compared with fp32's
+(``crop_fidelity``). Why: a variant's AUC drift on a few sequences is chaotic (one changed peak sends a
+whole sequence elsewhere; OpenVINO f32, exact to 1e-6, drifted +1.4 on dev/), while how often the
+peak moves on fixed crops is a steady read of the quantization error, fit to choose a recipe on the
+training split before any report set is tracked.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -100,6 +111,65 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str
             t.track(f)
         k += 1
     return feeds[:frames]
+
+
+def box_iou_cxcywh(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two ``(cx, cy, w, h)`` boxes (0 when either is empty)."""
+    ix = min(a[0] + a[2] / 2, b[0] + b[2] / 2) - max(a[0] - a[2] / 2, b[0] - b[2] / 2)
+    iy = min(a[1] + a[3] / 2, b[1] + b[3] / 2) - max(a[1] - a[3] / 2, b[1] - b[3] / 2)
+    inter = max(ix, 0.0) * max(iy, 0.0)
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+# A crop whose decoded box overlaps fp32's by less than this counts as a moved peak: the variant
+# would send the tracker elsewhere on that frame.
+MOVED_IOU = 0.5
+
+
+def crop_fidelity(reference: list[dict[str, np.ndarray]], variant: list[dict[str, np.ndarray]],
+                  window: np.ndarray | None) -> dict[str, float]:
+    """How closely a variant's graph-1 outputs follow fp32's on the same crops, decoded as the tracker
+    decodes them (``decode_peak`` with its window): mean and 5th-percentile IoU of the two boxes, the
+    share of crops whose peak moved (IoU < ``MOVED_IOU``) and the mean absolute change of the peak score."""
+    from matrack_rt.geometry import decode_peak
+
+    if len(reference) != len(variant) or not reference:
+        raise ValueError(f"need the same non-zero number of crops, got {len(reference)} and {len(variant)}")
+    ious, score_change = [], []
+    for a, b in zip(reference, variant):
+        ba, sa, _ = decode_peak(a["score_map"][0, 0], a["size_map"][0], a["offset_map"][0], window)
+        bb, sb, _ = decode_peak(b["score_map"][0, 0], b["size_map"][0], b["offset_map"][0], window)
+        ious.append(box_iou_cxcywh(ba, bb))
+        score_change.append(abs(sa - sb))
+    iou = np.array(ious)
+    return {"crops": len(iou), "mean_iou": round(float(iou.mean()), 5),
+            "p05_iou": round(float(np.quantile(iou, 0.05)), 5), "moved": round(float((iou < MOVED_IOU).mean()), 5),
+            "mean_abs_score_change": round(float(np.mean(score_change)), 5)}
+
+
+def fidelity(model: Path, variants: list[Path], frames: int, seed: int, dataset: str | None,
+             root: str | None) -> dict[str, dict]:
+    """``crop_fidelity`` of each variant on ``frames`` crops the fp32 tracker makes (``calibration_crops``
+    with ``seed``: use another seed than the calibration's 0 for crops the static recipes never saw)."""
+    from matrack_rt import OnnxModel
+    from matrack_rt.geometry import hanning_window
+
+    missing = [str(v) for v in variants if not v.is_file()]
+    if missing:  # before the (slow) recording
+        raise SystemExit(f"no such variant file(s): {', '.join(missing)}")
+    feeds = calibration_crops(model, frames, seed=seed, dataset=dataset, root=root)
+    ref = OnnxModel(model, providers=["CPUExecutionProvider"])
+    window = hanning_window(ref.metadata.feat_size)
+    reference = [ref.run_graph1(f["template_tokens"], f["search"]) for f in feeds]
+    out = {}
+    for v in variants:
+        m = OnnxModel(v, providers=["CPUExecutionProvider"])
+        if m.metadata.model_id != ref.metadata.model_id:
+            raise SystemExit(f"{v}: model id {m.metadata.model_id} is not {model}'s {ref.metadata.model_id}")
+        out[str(v)] = crop_fidelity(reference, [m.run_graph1(f["template_tokens"], f["search"]) for f in feeds],
+                                    window)
+    return out
 
 
 def _calibration_reader(feeds: list[dict[str, np.ndarray]]):
@@ -242,7 +312,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--calib-dataset", help="calibrate static int8 on this dataset's sequences (e.g. otb)")
     ap.add_argument("--calib-root", help="root of --calib-dataset (e.g. ../shared/data/real/train)")
     ap.add_argument("--static-ops", default="MatMul,Conv", help="op types static int8 quantizes")
+    ap.add_argument("--fidelity", nargs="+", type=Path, metavar="VARIANT",
+                    help="write nothing: compare these variants of MODEL with it crop by crop")
+    ap.add_argument("--fidelity-seed", type=int, default=1, help="--fidelity: seed of the recorded crops")
+    ap.add_argument("--json", type=Path, help="--fidelity: also write the figures here")
     args = ap.parse_args(argv)
+    if args.fidelity:
+        res = fidelity(args.model, args.fidelity, args.calib_frames, args.fidelity_seed, args.calib_dataset,
+                       args.calib_root)
+        for v, r in res.items():
+            print(f"{v}: mean IoU {r['mean_iou']:.4f}, 5th pct {r['p05_iou']:.4f}, moved {100 * r['moved']:.2f}% "
+                  f"of {r['crops']} crops, score change {r['mean_abs_score_change']:.4f}")
+        if args.json:
+            command = "python export/quantize.py " + " ".join(sys.argv[1:] if argv is None else argv)
+            args.json.write_text(json.dumps({"reference": str(args.model), "command": command, "variants": res},
+                                            indent=2) + "\n")
+        return 0
     static_convs = tuple(s for s in args.static_convs.split(",") if s)  # checked before anything is written
     variants = {
         "int8_dynamic": lambda: int8_dynamic(args.model, args.per_channel, static_convs, args.calib_frames,

@@ -283,6 +283,28 @@ def test_ship_check_picks_the_recipe_within_the_drift_bound():
     assert out["recipe"] == "MATrack-c-int8"
 
 
+@pytest.mark.parametrize("drift_sets, recipe, within", [
+    (("dev", "synth"), "MATrack-c-int8", False),            # one pass: the int8 file drifts -2.0 on dev/
+    (("dev_r5", "synth"), "MATrack-c-int8", True),          # with restarts it is within the bound
+    (("dev", "dev_r5", "synth"), "MATrack-c-int8", False),  # every named set counts
+])
+def test_ship_check_reads_the_drift_on_the_named_sets(drift_sets, recipe, within):
+    judge = _load_script("ship_check").judge
+    fp32 = {**_BASE, "dev": 0.60, "dev_r5": 0.505}
+    out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+                drift_sets=drift_sets)
+    assert out["recipe"] == recipe and sorted(out["drift"]) == sorted(drift_sets)
+    assert out["rules"]["iv_drift_within_bound"] is within
+
+
+@pytest.mark.parametrize("drift_sets", [(), ("dev_r9",), ("dev", "night")])
+def test_ship_check_refuses_unknown_drift_sets(drift_sets):
+    judge = _load_script("ship_check").judge
+    with pytest.raises(ValueError, match="drift sets"):
+        judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+              drift_sets=drift_sets)
+
+
 def test_ship_check_refuses_reports_paired_against_another_file():
     judge = _load_script("ship_check").judge
     reports = _ship_reports(_BASE, _BASE, _BASE, _PEER)

@@ -198,6 +198,57 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
         assert not np.array_equal(a[k], b[k])  # it did quantize something
 
 
+def _maps(rng, f=8, peak=(3, 4), size=0.25, offset=0.5):
+    """Graph-1 outputs with one clear peak at cell ``peak`` (row, column) over fresh random clutter."""
+    score = rng.uniform(0, 0.3, (1, 1, f, f)).astype(np.float32)
+    score[0, 0, peak[0], peak[1]] = 0.9
+    return {"score_map": score, "size_map": np.full((1, 2, f, f), size, np.float32),
+            "offset_map": np.full((1, 2, f, f), offset, np.float32)}
+
+
+@pytest.mark.parametrize("change, mean_iou, moved", [
+    ({}, 1.0, 0.0),                                   # the same maps
+    ({"size": 0.25 * 1.1}, 1 / 1.21, 0.0),            # boxes 10% wider and taller: IoU 1/1.21
+    ({"peak": (3, 6)}, 0.0, 1.0),                     # the peak moved two cells (wider than the box)
+    # a third of a cell (1/24 of the crop) right and down: a 0.25-wide box keeps IoU (5/24)^2 / (1/8 - (5/24)^2)
+    ({"offset": 0.5 + 1 / 3}, (5 / 24) ** 2 / (1 / 8 - (5 / 24) ** 2), 0.0),
+])
+def test_crop_fidelity_reads_how_far_the_variants_box_moved(change, mean_iou, moved):
+    q = _quantize_module()
+    rng = np.random.default_rng()
+    ref, var = [], []
+    for _ in range(5):
+        seed = int(rng.integers(1 << 30))
+        ref.append(_maps(np.random.default_rng(seed)))
+        var.append(_maps(np.random.default_rng(seed), **change))
+    out = q.crop_fidelity(ref, var, None)
+    assert out["crops"] == 5 and out["moved"] == moved
+    assert out["mean_iou"] == pytest.approx(mean_iou, abs=1e-4)
+    assert out["mean_abs_score_change"] == pytest.approx(0.0, abs=1e-6)  # the peak score did not change
+    with pytest.raises(ValueError, match="same non-zero number"):
+        q.crop_fidelity(ref, var[:-1], None)
+
+
+def test_quantize_fidelity_compares_variants_and_refuses_a_missing_file(tmp_path, edge_export, capsys):
+    import json
+    import shutil
+
+    _, g1 = edge_export
+    src = tmp_path / "edge.onnx"
+    shutil.copyfile(g1, src)
+    shutil.copyfile(g1.with_name("edge.ntc.onnx"), tmp_path / "edge.ntc.onnx")
+    q = _quantize_module()
+    int8 = q.int8_dynamic(src)
+    with pytest.raises(SystemExit, match="no such variant"):
+        q.main([str(src), "--fidelity", str(int8), str(tmp_path / "absent.onnx"), "--calib-frames", "6"])
+    out = tmp_path / "fid.json"
+    assert q.main([str(src), "--fidelity", str(src), str(int8), "--calib-frames", "6", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["variants"]
+    assert res[str(src)]["mean_iou"] == 1.0 and res[str(src)]["moved"] == 0.0  # fp32 against itself
+    assert res[str(int8)]["crops"] == 6 and res[str(int8)]["mean_abs_score_change"] > 0  # it did quantize
+    assert "moved" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("scopes", ["neck", "head,neck", "stem,,tail"])
 def test_quantize_refuses_an_unknown_conv_scope_before_writing(tmp_path, edge_export, scopes):
     import shutil
