@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Judge a training stage against the shipped model and NanoTrack v2 on the same frames, as the stage
 # rules in benchmarks/results/eval/ship_rule_session*.txt ask: export the checkpoint, choose its lost
-# threshold and lost-target search on validation data only (dev/ OPE for the threshold; dev/ with 5
-# restarts, darkened seed 0, data/synth_night_val and data/synth_night_val2 for the search), write the int8 recipes (dynamic;
-# dynamic with the AKTG's MatMuls in fp32), track every report set and print one table per set with the
+# threshold and lost-target search on validation data only (dev/ with 5 restarts, darkened seed 0,
+# data/synth_night_val and data/synth_night_val2 for both; dev/ one pass proposes the threshold that guards
+# the choice), write the int8 recipes (dynamic; dynamic with the AKTG's MatMuls in fp32), track every
+# report set and print one table per set with the
 # paired difference to the shipped int8 file, then apply the ship rules (benchmarks/ship_check.py, the int8
 # drift read on DRIFT_SETS, default dev/ with 5 restarts and the synthetic set: session 14's read). The
 # static-head recipe (export/quantize.py --static-convs head) is no longer tracked: it drifted 2.5-2.7 from
@@ -68,9 +69,25 @@ out=runs/cand_$name
 [ -d "$RES/dev/otb/$shipped" ] || { echo "candidate.sh: run 'candidate.sh baselines $RES' first" >&2; exit 2; }
 mkdir -p $out/sweep
 python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_edge
-thr=$(python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev \
+# the lost threshold: dev/ one pass proposes one (the choice up to session 13), then the four validation sets
+# choose, guarded by dev/ r5 within 1 of the proposal (session 14: the synthetic validation sets preferred
+# a lower threshold than dev/ one pass by 3-5 points, the darkened one a higher)
+dev_thr=$(python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev \
       --lost-thresholds 0,0.1,0.2,0.3 --sweep-only --json $out/lost_threshold.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
+thrs=0,0.1,0.2,0.3
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
+  --lost-thresholds $thrs --sweep-only --json $out/lt_devr5.json > /dev/null &
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark135 --root data/dev_night \
+  --lost-thresholds $thrs --sweep-only --json $out/lt_dark0.json > /dev/null
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val2 \
+  --lost-thresholds $thrs --sweep-only --json $out/lt_synthval2.json > /dev/null &
+python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val \
+  --lost-thresholds $thrs --sweep-only --json $out/lt_synthval.json > /dev/null
+wait
+thr=$(python benchmarks/choose_lost_search.py devr5=$out/lt_devr5.json dark0=$out/lt_dark0.json \
+      synthval=$out/lt_synthval.json synthval2=$out/lt_synthval2.json --sweep lost_threshold \
+      --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt 2>/dev/null)
 arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_devr5.json > /dev/null &

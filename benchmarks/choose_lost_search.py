@@ -3,9 +3,12 @@
 validation sets (ship_rule_session6.txt rule 1): the arm with the best mean AUC over the sets, among the
 arms whose score on the guard set (dev/ with restarts: the steadiest read) is within ``--tolerance`` of
 holding still (1:1:0). Prints the chosen arm (growth:max_scale:delay[:reacquire[:scan]]) and writes the table.
+``--sweep lost_threshold --baseline T`` chooses the lost threshold the same way from ``--lost-thresholds``
+reports, the guard bounded by threshold T's score (session 14: the threshold had been chosen on dev/ one
+pass alone, where synthetic validation sets preferred a lower one by 3-5 points).
 
     python benchmarks/choose_lost_search.py devr5=a.json dark0=b.json synthval=c.json \
-        [--guard devr5] [--tolerance 1.0] [--table out.txt]
+        [--guard devr5] [--tolerance 1.0] [--sweep lost_search|lost_threshold] [--baseline ARM] [--table out.txt]
 """
 
 from __future__ import annotations
@@ -18,15 +21,17 @@ from pathlib import Path
 HOLD_STILL = "1:1:0"
 
 
-def choose_lost_search(sweeps: dict[str, dict[str, float]], guard: str, tolerance: float) -> str:
-    """``sweeps`` maps set name -> {arm: AUC}; every set must score the same arms, hold-still among them.
-    Ties go to the earlier arm in the guard set's order."""
+def choose_lost_search(sweeps: dict[str, dict[str, float]], guard: str, tolerance: float,
+                       baseline: str = HOLD_STILL) -> str:
+    """``sweeps`` maps set name -> {arm: AUC}; every set must score the same arms, ``baseline`` (the arm
+    the guard set bounds the choice by: hold-still for the search) among them. Ties go to the earlier arm
+    in the guard set's order."""
     arms = list(sweeps[guard])
     if any(set(s) != set(arms) for s in sweeps.values()):
         raise ValueError(f"the sets score different arms: { {k: sorted(v) for k, v in sweeps.items()} }")
-    if HOLD_STILL not in arms:
-        raise ValueError(f"hold-still ({HOLD_STILL}) must be one of the arms, got {arms}")
-    floor = sweeps[guard][HOLD_STILL] - tolerance
+    if baseline not in arms:
+        raise ValueError(f"the baseline arm {baseline} must be one of the arms, got {arms}")
+    floor = sweeps[guard][baseline] - tolerance
     eligible = [a for a in arms if sweeps[guard][a] >= floor]
     return max(eligible, key=lambda a: sum(s[a] for s in sweeps.values()) / len(sweeps))
 
@@ -36,8 +41,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("reports", nargs="+", help="NAME=ntc_ablation.json, one per validation set")
     ap.add_argument("--guard", default="devr5", help="the set whose hold-still score bounds the choice")
     ap.add_argument("--tolerance", type=float, default=1.0)
+    ap.add_argument("--sweep", choices=("lost_search", "lost_threshold"), default="lost_search",
+                    help="which sweep of the reports to choose from")
+    ap.add_argument("--baseline", help=f"the arm the guard bounds the choice by (default {HOLD_STILL} for "
+                    "lost_search; required for lost_threshold, e.g. the stored threshold)")
     ap.add_argument("--table", help="also write the table here")
     args = ap.parse_args(argv)
+    if args.sweep == "lost_threshold" and args.baseline is None:
+        ap.error("--sweep lost_threshold needs --baseline (the threshold the guard set bounds the choice by)")
+    baseline = HOLD_STILL if args.baseline is None else args.baseline
+    key = f"{args.sweep}_sweep"
     sweeps, thresholds = {}, set()
     for item in args.reports:
         name, sep, path = item.partition("=")
@@ -45,21 +58,21 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{item!r} is not NAME=PATH")
         try:
             rep = json.loads(Path(path).read_text())
-            sweeps[name] = rep["lost_search_sweep"]
+            sweeps[name] = rep[key]
         except (OSError, ValueError, KeyError) as exc:
-            ap.error(f"{path}: not an ntc_ablation.py report with a lost_search_sweep ({exc})")
+            ap.error(f"{path}: not an ntc_ablation.py report with a {key} ({exc})")
         thresholds.add(rep.get("lost_threshold"))
     if args.guard not in sweeps:
         ap.error(f"--guard {args.guard!r} is not one of {sorted(sweeps)}")
     try:
-        chosen = choose_lost_search(sweeps, args.guard, args.tolerance)
+        chosen = choose_lost_search(sweeps, args.guard, args.tolerance, baseline)
     except ValueError as exc:
         ap.error(str(exc))
     names = list(sweeps)
     lines = [f"{arm} {' / '.join(names)} {[sweeps[n][arm] for n in names]} "
              f"mean {sum(sweeps[n][arm] for n in names) / len(names):.2f}" for arm in sweeps[args.guard]]
-    lines.append(f"lost threshold {sorted(thresholds, key=str)}; guard {args.guard} within {args.tolerance:g} "
-                 f"of {HOLD_STILL}; chosen {chosen}")
+    held = f"lost threshold {sorted(thresholds, key=str)}; " if args.sweep == "lost_search" else ""
+    lines.append(f"{held}guard {args.guard} within {args.tolerance:g} of {baseline}; chosen {chosen}")
     if args.table:
         Path(args.table).write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:-1]), file=sys.stderr)

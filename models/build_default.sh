@@ -31,17 +31,17 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 #     comments record them)
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
-#     first two blocks, fine-tuned. checkpoints/edge_d2n.pt is the shipped step-24,600 compact; the config
-#     now resumes the line from session 13's stages (checkpoints/edge_d2n_s13b.pt, not shipped): for the
-#     shipped files set resume_from = "checkpoints/edge_d2n.pt" and steps = 24600 (the NTC stage retrains);
-#     from stage a instead, first `python -m matrack_rt.train --compact runs/edge_d3n/final.pt
-#     checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records)
+#     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800, the config's comments
+#     record each). checkpoints/edge_d2n.pt is the shipped step-29,800 compact (session 14), which the
+#     config resumes for the next stage; for the shipped files as they are, skip this step and set
+#     ck=checkpoints/edge_d2n.pt below; from stage a instead, first `python -m matrack_rt.train --compact
+#     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
 until [ -f runs/edge_d2n/final.pt ]; do python -m matrack_rt.train configs/edge_d2n.toml; done
 ck=runs/edge_d2n/final.pt
 
 # 2. export, judged as every stage is (benchmarks/candidate.sh: lost threshold and lost-target search
-#    chosen on validation data only - dev/ one pass for the threshold; dev/ with 5 restarts, darkened seed 0
-#    and a synthetic validation set, seeds disjoint from the report set, for the search - both int8
+#    chosen on validation data only - dev/ with 5 restarts, darkened seed 0 and two synthetic validation
+#    sets, seeds disjoint from the report set, with dev/ one pass proposing the guarding threshold - both int8
 #    recipes, every report set against the committed shipped files and NanoTrack, benchmarks/ship_check.py);
 #    the NTC band is the paper's (0.3, 0.8), the search-region floor (48 px) comes with the checkpoint
 mkdir -p results

@@ -224,8 +224,29 @@ def test_choose_lost_search_refuses_mismatched_sets():
     choose = _load_script("choose_lost_search").choose_lost_search
     with pytest.raises(ValueError, match="different arms"):
         choose({"a": {"1:1:0": 1.0}, "b": {"1:1:0": 1.0, "2:2:2": 1.0}}, "a", 1.0)
-    with pytest.raises(ValueError, match="hold-still"):
+    with pytest.raises(ValueError, match="baseline arm 1:1:0"):
         choose({"a": {"2:2:2": 1.0}}, "a", 1.0)
+
+
+@pytest.mark.parametrize("guard, chosen", [
+    ({"0.0": 47.0, "0.1": 49.5, "0.3": 50.0}, "0.1"),   # 0.0 has the best mean but is 3 below 0.3 on the guard
+    ({"0.0": 49.2, "0.1": 49.5, "0.3": 50.0}, "0.0"),   # all within 1 of the baseline: the best mean
+    ({"0.0": 45.0, "0.1": 48.0, "0.3": 50.0}, "0.3"),   # only the baseline is within 1
+])
+def test_choose_lost_threshold_from_the_threshold_sweeps(tmp_path, guard, chosen, capsys):
+    script = _load_script("choose_lost_search")
+    synth = {"0.0": 45.0, "0.1": 41.0, "0.3": 40.0}
+    reports = []
+    for name, sweep in (("devr5", guard), ("synthval", synth)):
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps({"lost_threshold_sweep": sweep, "lost_threshold": 0.3}))
+        reports.append(f"{name}={path}")
+    assert script.main([*reports, "--sweep", "lost_threshold", "--baseline", "0.3"]) == 0
+    assert capsys.readouterr().out.strip() == chosen
+    with pytest.raises(SystemExit):  # a threshold choice needs the baseline it is bounded by
+        script.main([*reports, "--sweep", "lost_threshold"])
+    with pytest.raises(SystemExit):  # the search sweep is absent from these reports
+        script.main(reports)
 
 
 def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float = 0.01, head: dict | None = None,
