@@ -4,9 +4,9 @@
 # threshold and lost-target search on validation data only (dev/ with 5 restarts, darkened seed 0,
 # data/synth_night_val and data/synth_night_val2 for both; dev/ one pass proposes the threshold that guards
 # the choice), write the int8 recipes (dynamic; dynamic with the AKTG's MatMuls in fp32), track every
-# report set and print one table per set with the
-# paired difference to the shipped int8 file, then apply the ship rules (benchmarks/ship_check.py, the int8
-# drift read on DRIFT_SETS, default dev/ with 5 restarts and the synthetic set: session 14's read). The
+# report set and print one table per set with the paired difference to the shipped int8 file, then apply
+# the ship rules (benchmarks/ship_check.py, the int8 drift read on DRIFT_SETS, default dev/ with 5
+# restarts and the synthetic set: session 14's read). The
 # static-head recipe (export/quantize.py --static-convs head) is no longer tracked: it drifted 2.5-2.7 from
 # fp32 on dev/ in sessions 7 and 12 and was never the chosen recipe.
 #
@@ -87,7 +87,7 @@ python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthet
 wait
 thr=$(python benchmarks/choose_lost_search.py devr5=$out/lt_devr5.json dark0=$out/lt_dark0.json \
       synthval=$out/lt_synthval.json synthval2=$out/lt_synthval2.json --sweep lost_threshold \
-      --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt 2>/dev/null)
+      --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt 2>/dev/null)  # sweep keys read 0.0, 0.1
 arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
 python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
   --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_devr5.json > /dev/null &
