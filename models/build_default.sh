@@ -60,7 +60,7 @@ done
 # the shipped int8 recipe (session 12): every weight MatMul dynamic int8, as candidate.sh wrote it above
 # (for session 11's 3-block files it was `--fp32-gates`; README deviation 24)
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
-python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32
+python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32 --restarts 5  # the read of deviation 26
 python -m matrack_rt.train --compact $ck checkpoints/edge_d2n.pt
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
