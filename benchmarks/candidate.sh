@@ -75,31 +75,23 @@ python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_
 dev_thr=$(python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev \
       --lost-thresholds 0,0.1,0.2,0.3 --sweep-only --json $out/lost_threshold.json | tail -1 \
       | python -c "import json, sys; print(json.load(sys.stdin)['lost_threshold'])")
-thrs=0,0.1,0.2,0.3
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
-  --lost-thresholds $thrs --sweep-only --json $out/lt_devr5.json > /dev/null &
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark135 --root data/dev_night \
-  --lost-thresholds $thrs --sweep-only --json $out/lt_dark0.json > /dev/null
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val2 \
-  --lost-thresholds $thrs --sweep-only --json $out/lt_synthval2.json > /dev/null &
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val \
-  --lost-thresholds $thrs --sweep-only --json $out/lt_synthval.json > /dev/null
-wait
-thr=$(python benchmarks/choose_lost_search.py devr5=$out/lt_devr5.json dark0=$out/lt_dark0.json \
-      synthval=$out/lt_synthval.json synthval2=$out/lt_synthval2.json --sweep lost_threshold \
+sweep_validation() {  # PREFIX NTC_ABLATION_ARGS...: the four validation sets, two at a time, into $out/PREFIX_<set>.json
+  local p=$1 g=$out/sweep/matrack_edge.onnx bg; shift
+  python benchmarks/ntc_ablation.py $g --dataset otb --root $dev --restarts 5 "$@" --sweep-only --json $out/${p}_devr5.json > /dev/null &
+  bg=$!
+  python benchmarks/ntc_ablation.py $g --dataset uavdark135 --root data/dev_night "$@" --sweep-only --json $out/${p}_dark0.json > /dev/null
+  wait $bg  # its exit status, so that set -e stops on a failed sweep
+  python benchmarks/ntc_ablation.py $g --dataset synthetic --root data/synth_night_val2 "$@" --sweep-only --json $out/${p}_synthval2.json > /dev/null &
+  bg=$!
+  python benchmarks/ntc_ablation.py $g --dataset synthetic --root data/synth_night_val "$@" --sweep-only --json $out/${p}_synthval.json > /dev/null
+  wait $bg
+}
+sets() { echo devr5=$out/$1_devr5.json dark0=$out/$1_dark0.json synthval=$out/$1_synthval.json synthval2=$out/$1_synthval2.json; }
+sweep_validation lt --lost-thresholds 0,0.1,0.2,0.3
+thr=$(python benchmarks/choose_lost_search.py $(sets lt) --sweep lost_threshold \
       --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt 2>/dev/null)  # sweep keys read 0.0, 0.1
-arms=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset otb --root $dev --restarts 5 \
-  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_devr5.json > /dev/null &
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset uavdark135 --root data/dev_night \
-  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_dark0.json > /dev/null
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val2 \
-  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval2.json > /dev/null &
-python benchmarks/ntc_ablation.py $out/sweep/matrack_edge.onnx --dataset synthetic --root data/synth_night_val \
-  --lost-thresholds $thr --lost-searches $arms --sweep-only --json $out/ls_synthval.json > /dev/null
-wait
-search=$(python benchmarks/choose_lost_search.py devr5=$out/ls_devr5.json dark0=$out/ls_dark0.json \
-         synthval=$out/ls_synthval.json synthval2=$out/ls_synthval2.json --table $out/lost_search.txt 2>/dev/null)
+sweep_validation ls --lost-thresholds $thr --lost-searches 1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
+search=$(python benchmarks/choose_lost_search.py $(sets ls) --table $out/lost_search.txt 2>/dev/null)
 echo "lost threshold $thr, lost search $search"
 python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \
   --update-band 0.3,0.8 --lost-search ${search//:/,}

@@ -113,15 +113,6 @@ def calibration_crops(model_path: Path, frames: int, seed: int = 0, dataset: str
     return feeds[:frames]
 
 
-def box_iou_cxcywh(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two ``(cx, cy, w, h)`` boxes (0 when either is empty)."""
-    ix = min(a[0] + a[2] / 2, b[0] + b[2] / 2) - max(a[0] - a[2] / 2, b[0] - b[2] / 2)
-    iy = min(a[1] + a[3] / 2, b[1] + b[3] / 2) - max(a[1] - a[3] / 2, b[1] - b[3] / 2)
-    inter = max(ix, 0.0) * max(iy, 0.0)
-    union = a[2] * a[3] + b[2] * b[3] - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
 # A crop whose decoded box overlaps fp32's by less than this counts as a moved peak: the variant
 # would send the tracker elsewhere on that frame.
 MOVED_IOU = 0.5
@@ -132,20 +123,21 @@ def crop_fidelity(reference: list[dict[str, np.ndarray]], variant: list[dict[str
     """How closely a variant's graph-1 outputs follow fp32's on the same crops, decoded as the tracker
     decodes them (``decode_peak`` with its window): mean and 5th-percentile IoU of the two boxes, the
     share of crops whose peak moved (IoU < ``MOVED_IOU``) and the mean absolute change of the peak score."""
-    from matrack_rt.geometry import decode_peak
+    from matrack_rt.eval.metrics import overlap_ratio
+    from matrack_rt.geometry import cxcywh_to_xywh, decode_peak
 
     if len(reference) != len(variant) or not reference:
         raise ValueError(f"need the same non-zero number of crops, got {len(reference)} and {len(variant)}")
-    ious, score_change = [], []
-    for a, b in zip(reference, variant):
-        ba, sa, _ = decode_peak(a["score_map"][0, 0], a["size_map"][0], a["offset_map"][0], window)
-        bb, sb, _ = decode_peak(b["score_map"][0, 0], b["size_map"][0], b["offset_map"][0], window)
-        ious.append(box_iou_cxcywh(ba, bb))
-        score_change.append(abs(sa - sb))
-    iou = np.array(ious)
+    peaks = [[decode_peak(o["score_map"][0, 0], o["size_map"][0], o["offset_map"][0], window) for o in outs]
+             for outs in (reference, variant)]
+    # boxes in crop units may start left of or above the crop, which overlap_ratio reads as absent ground
+    # truth (a coordinate <= 0, pysot's rule): both move one crop right and down, the IoU does not change
+    ref_box, var_box = (np.array([cxcywh_to_xywh(box) + (1, 1, 0, 0) for box, _, _ in p]) for p in peaks)
+    iou = np.maximum(overlap_ratio(var_box, ref_box), 0.0)  # an empty fp32 box: a miss, as in pseudo.py
+    score_change = np.abs([a[1] - b[1] for a, b in zip(*peaks)])
     return {"crops": len(iou), "mean_iou": round(float(iou.mean()), 5),
             "p05_iou": round(float(np.quantile(iou, 0.05)), 5), "moved": round(float((iou < MOVED_IOU).mean()), 5),
-            "mean_abs_score_change": round(float(np.mean(score_change)), 5)}
+            "mean_abs_score_change": round(float(score_change.mean()), 5)}
 
 
 def fidelity(model: Path, variants: list[Path], frames: int, seed: int, dataset: str | None,
