@@ -44,9 +44,11 @@ def pick_recipe(reports: dict, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) ->
 
 def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED,
           drift_sets: tuple[str, ...] = DRIFT_SETS) -> dict:
-    """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets (the first
-    takes darkened seed 0's place) and synth; the drift is read on ``drift_sets``. Returns each rule's
-    figures and verdict."""
+    """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets and synth; the
+    drift is read on ``drift_sets``. Returns each rule's figures and verdict. Rule (i) reads the darkened
+    floor on the mean over ``dark_sets``, as the rules since session 11 write it (session 10's one darkened
+    copy was also checked alone as the first dark set; with several seeds that singled out whichever seed
+    came first)."""
     unknown = [s for s in drift_sets if s not in reports]
     if unknown or not drift_sets:
         raise ValueError(f"drift sets {list(drift_sets)}: expected some of {sorted(reports)}")
@@ -58,8 +60,7 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
         raise ValueError(f"every report must be made with --against {shipped}")
     dark_mean = sum(auc[s] for s in dark_sets) / len(dark_sets)
     peer_dark_mean = sum(peer[s] for s in dark_sets) / len(dark_sets)
-    floors = {"dev": auc["dev"] >= DEV_FLOOR, dark_sets[0]: auc[dark_sets[0]] >= peer[dark_sets[0]],
-              "dark_mean": dark_mean >= peer_dark_mean}
+    floors = {"dev": auc["dev"] >= DEV_FLOOR, "dark_mean": dark_mean >= peer_dark_mean}
     beyond_noise = {s: p["mean"] > -SE_FACTOR * p["sem"] for s, p in paired.items()}
     dark_gap = sum(paired[s]["mean"] for s in dark_sets) / len(dark_sets)
     together = (paired["dev"]["mean"] + paired["dev_r5"]["mean"] + dark_gap + paired["synth"]["mean"]) / 4

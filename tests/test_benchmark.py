@@ -276,16 +276,18 @@ _BASE = dict(zip(SETS, (0.58, 0.50, 0.48, 0.41, 0.44, 0.52)))
 _PEER = dict(zip(SETS, (0.56, 0.53, 0.44, 0.37, 0.44, 0.47)))
 
 
-@pytest.mark.parametrize("cand, ships, failing", [
-    ({**_BASE}, True, set()),                                             # equal everywhere: no worse
-    ({**_BASE, "dev": 0.565}, True, set()),                               # 1.5 below on dev/, within 2 SE (2.0)
-    ({**_BASE, "dev": 0.545}, False, {"i_floors", "ii_no_set_worse_beyond_noise", "iii_together_no_worse"}),
-    ({**_BASE, "dark_s0": 0.43}, False, {"i_floors", "ii_no_set_worse_beyond_noise"}),  # together -0.42: holds
-    ({**_BASE, "dev": 0.57, "dev_r5": 0.49, "synth": 0.51}, False, {"iii_together_no_worse"}),  # -0.75 together
+@pytest.mark.parametrize("cand, peer, ships, failing", [
+    ({**_BASE}, _PEER, True, set()),                                      # equal everywhere: no worse
+    ({**_BASE, "dev": 0.565}, _PEER, True, set()),                        # 1.5 below on dev/, within 2 SE (2.0)
+    ({**_BASE, "dev": 0.545}, _PEER, False, {"i_floors", "ii_no_set_worse_beyond_noise", "iii_together_no_worse"}),
+    # below NanoTrack on the first darkened seed alone, above it on the mean: the floor reads the mean
+    ({**_BASE, "dark_s0": 0.43}, _PEER, False, {"ii_no_set_worse_beyond_noise"}),  # together -0.42: holds
+    ({**_BASE}, {**_PEER, "dark_s0": 0.50, "dark_s1": 0.45}, False, {"i_floors"}),  # darkened mean 44.3 < 46.3
+    ({**_BASE, "dev": 0.57, "dev_r5": 0.49, "synth": 0.51}, _PEER, False, {"iii_together_no_worse"}),  # -0.75
 ])
-def test_ship_check_rules(cand, ships, failing):
+def test_ship_check_rules(cand, peer, ships, failing):
     judge = _load_script("ship_check").judge
-    out = judge(_ship_reports(cand, cand, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    out = judge(_ship_reports(cand, cand, _BASE, peer), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
     assert out["ships_on_accuracy"] is ships
     assert {r for r, ok in out["rules"].items() if not ok} == failing
 
