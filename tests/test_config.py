@@ -34,6 +34,8 @@ def test_base_group_sizes_match_the_paper():
         ({"search_min_side": -1}, "search_min_side"),
         ({"search_min_side": 64.5}, "search_min_side"),
         ({"search_min_side": True}, "search_min_side"),
+        ({"template_min_side": -1}, "template_min_side"),
+        ({"template_min_side": 24.0}, "template_min_side"),
     ],
 )
 def test_invalid_configs_raise(changes, message):

@@ -132,6 +132,21 @@ def test_search_region_floor_from_the_metadata_decodes_in_the_wider_region(min_s
     np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
 
 
+@pytest.mark.parametrize("min_side, side", [(0, 10), (16, 16), (8, 10)])
+def test_template_region_floor_from_the_metadata_sets_the_template_scale(min_side, side):
+    # a 5 x 5 white target on black: the template region is ceil(5 * 2) = 10 px, or the floor when larger,
+    # drawn into the fake's 32 px template, so the target spans 5 * 32 / side px of it
+    backend = ScriptedBackend([(0.9, CENTER, (0.2, 0.2), 0.9)])
+    backend.metadata = dataclasses.replace(backend.metadata, template_min_side=min_side)
+    f = np.zeros((100, 140, 3), np.uint8)
+    f[40:45, 60:65] = 255
+    Tracker(backend).init(f, (60, 40, 5, 5))
+    template = backend.candidates[0][0]  # init encodes the first crop as both templates
+    columns = np.flatnonzero(template.max(axis=(0, 2)) > 127)
+    assert abs(len(columns) - 5 * 32 / side) <= 1
+    assert abs(columns.mean() - 15.5) <= 1  # centred
+
+
 def test_lost_target_keeps_the_box_and_recovers(rng):
     present = (0.9, CENTER, (0.2, 0.2), 0.9)
     gone = (0.05, (0, 0), (0.5, 0.5), 0.9)  # flat, low map with its peak on clutter

@@ -61,6 +61,10 @@ class MATrackConfig:
             rule alone). A 5 px target gives a 20 px region at factor 4, which a target moving 10 px
             per frame leaves at once; with a floor the region stays wide and the target is smaller
             in the crop. The runtime and the training crops apply the same rule (graph metadata).
+        template_min_side: least side of the template region in frame pixels (ours; 0 = off, as
+            files exported before it). With only the search floor, a target under
+            search_min_side / search_factor px is drawn twice as large in the template as in the
+            search crop; ``search_min_side * template_size / search_size`` keeps the two scales equal.
         embed_dim, depth, num_heads, mlp_ratio: O-ViT width, number of blocks, heads, MLP ratio.
         mhb_heads: heads of the MHB cross-attentions.
         aktg_hidden: hidden width of the AKTG MLPs (they act on one head's C/h channels).
@@ -80,6 +84,7 @@ class MATrackConfig:
     search_factor: float = 4.0
     template_factor: float = 2.0
     search_min_side: int = 0
+    template_min_side: int = 0
     embed_dim: int = 768
     depth: int = 12
     num_heads: int = 12
@@ -110,8 +115,10 @@ class MATrackConfig:
             v = getattr(self, key)
             if not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(f"{key} must be a positive number, got {v!r}")
-        if not isinstance(self.search_min_side, int) or isinstance(self.search_min_side, bool) or self.search_min_side < 0:
-            raise ConfigError(f"search_min_side must be an int >= 0 (frame pixels; 0 = off), got {self.search_min_side!r}")
+        for key in ("search_min_side", "template_min_side"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ConfigError(f"{key} must be an int >= 0 (frame pixels; 0 = off), got {v!r}")
         for key in ("embed_dim", "depth", "num_heads", "mhb_heads", "aktg_hidden", "ntc_dim"):
             v = getattr(self, key)
             if not isinstance(v, int) or v < 1:

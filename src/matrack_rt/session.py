@@ -129,6 +129,7 @@ class ModelMetadata:
     lost_threshold: float | None
     props: dict
     search_min_side: int = 0  # optional key: files exported before it was added crop without a floor
+    template_min_side: int = 0  # optional key, as search_min_side
     lost_search: LostSearch | None = None  # optional: how a lost target is searched for
 
     @classmethod
@@ -158,12 +159,14 @@ class ModelMetadata:
                 precision=get("precision"), exporter_version=get("exporter_version"),
                 lost_threshold=float(lost) if lost is not None else None, props=dict(props),
                 search_min_side=int(props.get("matrack_rt.search_min_side", "0")),
+                template_min_side=int(props.get("matrack_rt.template_min_side", "0")),
                 lost_search=LostSearch.from_props(props),
             )
         except ValueError as exc:
             raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc
-        if meta.search_min_side < 0:
-            raise ModelFileError(f"{source}: search_min_side {meta.search_min_side} < 0 in metadata")
+        for key in ("search_min_side", "template_min_side"):
+            if getattr(meta, key) < 0:
+                raise ModelFileError(f"{source}: {key} {getattr(meta, key)} < 0 in metadata")
         if meta.feat_size * meta.output_stride != meta.search_size:
             raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
         return meta

@@ -325,4 +325,4 @@ class Tracker:
     # --- internals -------------------------------------------------------------------------------
     def _template(self, img: np.ndarray, box: np.ndarray) -> np.ndarray:
         m = self._meta
-        return crop(img, crop_info(box, m.template_factor, m.template_size))[None]
+        return crop(img, crop_info(box, m.template_factor, m.template_size, m.template_min_side))[None]

@@ -61,7 +61,7 @@ def test_metadata_and_shared_model_id(edge_export):
     assert p1["matrack_rt.role"] == "backbone_head" and p2["matrack_rt.role"] == "ntc"
     for key, value in (("config_name", "edge"), ("search_size", "128"), ("template_size", "64"),
                        ("output_stride", "16"), ("update_low", "0.5"), ("update_high", "1.0"),
-                       ("search_min_side", "0")):
+                       ("search_min_side", "0"), ("template_min_side", "0")):
         assert p1[f"matrack_rt.{key}"] == value
     # the graphs name their stem and its pretrained weights, and their cost
     assert p1["matrack_rt.stem"].startswith("mobilenet_v2: torchvision MobileNetV2, ImageNet-1k")
@@ -261,14 +261,21 @@ def test_quantize_refuses_an_unknown_conv_scope_before_writing(tmp_path, edge_ex
     assert sorted(p.name for p in tmp_path.iterdir()) == ["edge.onnx"]
 
 
-@pytest.mark.parametrize("props, expected", [({}, 0), ({"matrack_rt.search_min_side": "64"}, 64)])
-def test_search_min_side_is_read_from_the_metadata_and_absent_means_off(edge_export, props, expected):
+@pytest.mark.parametrize("key", ["search_min_side", "template_min_side"])
+@pytest.mark.parametrize("value, expected", [(None, 0), ("24", 24), ("-1", "< 0"), ("x", "malformed")])
+def test_region_floors_are_read_from_the_metadata_and_absent_means_off(edge_export, key, value, expected):
+    from matrack_rt.errors import ModelFileError
     from matrack_rt.session import ModelMetadata
 
     _, g1 = edge_export
     base = {p.key: p.value for p in onnx.load(str(g1), load_external_data=False).metadata_props}
-    base.pop("matrack_rt.search_min_side")  # a file exported before the key existed
-    assert ModelMetadata.from_props({**base, **props}, "test").search_min_side == expected
+    base.pop(f"matrack_rt.{key}")  # a file exported before the key existed
+    props = base if value is None else {**base, f"matrack_rt.{key}": value}
+    if isinstance(expected, str):
+        with pytest.raises(ModelFileError, match=expected):
+            ModelMetadata.from_props(props, "test")
+    else:
+        assert getattr(ModelMetadata.from_props(props, "test"), key) == expected
 
 
 @pytest.mark.parametrize("options, expected", [

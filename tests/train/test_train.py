@@ -224,6 +224,25 @@ def test_training_search_crops_use_the_runtime_region_floor(min_side, region):
     assert s["template_static"].shape == (cfg.template_size, cfg.template_size, 3)
 
 
+@pytest.mark.parametrize("min_side, region", [(0, 10), (24, 24), (8, 10)])
+def test_training_template_crops_use_the_runtime_template_floor(min_side, region):
+    import numpy as np
+
+    from matrack_rt.config import get_config
+    from matrack_rt.train.data import JitterConfig, make_sample
+
+    cfg = get_config("edge").replace(search_min_side=48, template_min_side=min_side)
+    still = JitterConfig(search_scale=0, search_center=0, flip_probability=0, blur_probability=0, color_jitter=0)
+    frame = np.zeros((200, 200, 3), np.uint8)
+    frame[60:65, 100:105] = 255
+    box = np.array([100.0, 60.0, 5.0, 5.0])
+    view = (frame, box, True)
+    s = make_sample([view, view, view], cfg, still, np.random.default_rng(0))
+    for key in ("template_static", "template_dynamic"):  # the same rule as Tracker's template crop
+        columns = np.flatnonzero(np.asarray(s[key]).max(axis=(0, 2)) > 127)
+        assert abs(len(columns) - 5 * cfg.template_size / region) <= 1, key
+
+
 @pytest.mark.parametrize("depth, error", [(1, None), (2, None), (0, "depth must be"), (3, "depth must be")])
 def test_compact_with_fewer_blocks_keeps_a_prefix_and_fine_tunes(tmp_path, depth, error):
     from matrack_rt.model import MATrack

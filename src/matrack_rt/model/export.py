@@ -44,6 +44,7 @@ def metadata_for(model: MATrack, role: str, mid: str, precision: str = "fp32") -
         "matrack_rt.search_factor": repr(float(c.search_factor)),
         "matrack_rt.template_factor": repr(float(c.template_factor)),
         "matrack_rt.search_min_side": str(c.search_min_side),
+        "matrack_rt.template_min_side": str(c.template_min_side),
         "matrack_rt.output_stride": str(c.output_stride),
         "matrack_rt.feat_size": str(c.feat_size),
         "matrack_rt.input_format": INPUT_FORMAT,

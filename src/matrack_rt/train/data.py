@@ -57,8 +57,10 @@ def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: n
         ref = np.array([rng.uniform(0, w - side), rng.uniform(0, h - side), ref[2], ref[3]])
     crops = []
     for frame, box, size, factor, min_side, sj, cj in (
-        (fs, bs, cfg.template_size, cfg.template_factor, 0, jit.template_scale, jit.template_center),
-        (fd, bd, cfg.template_size, cfg.template_factor, 0, jit.template_scale, jit.template_center),
+        (fs, bs, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
+         jit.template_center),
+        (fd, bd, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
+         jit.template_center),
         (fx, ref, cfg.search_size, cfg.search_factor, cfg.search_min_side, jit.search_scale, jit.search_center),
     ):
         info = crop_info(_jittered_box(box, sj, cj, rng), factor, size, min_side)
