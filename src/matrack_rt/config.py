@@ -62,9 +62,9 @@ class MATrackConfig:
             per frame leaves at once; with a floor the region stays wide and the target is smaller
             in the crop. The runtime and the training crops apply the same rule (graph metadata).
         template_min_side: least side of the template region in frame pixels (ours; 0 = off, as
-            files exported before it). With only the search floor, a target under
-            search_min_side / search_factor px is drawn twice as large in the template as in the
-            search crop; ``search_min_side * template_size / search_size`` keeps the two scales equal.
+            files exported before it). With only the search floor, a target of side s under
+            L = search_min_side / search_factor px is drawn L / s times larger in the template than in
+            the search crop; ``search_min_side * template_size / search_size`` keeps the scales equal.
         embed_dim, depth, num_heads, mlp_ratio: O-ViT width, number of blocks, heads, MLP ratio.
         mhb_heads: heads of the MHB cross-attentions.
         aktg_hidden: hidden width of the AKTG MLPs (they act on one head's C/h channels).
