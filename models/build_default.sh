@@ -33,7 +33,7 @@ until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
 #     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800, the config's comments
 #     record each). checkpoints/edge_d2n.pt is the shipped step-29,800 compact (session 14); the config
-#     resumes the line from the stages after it (checkpoints/edge_d2n_s16.pt, step 37,000, not shipped).
+#     resumes the line from the stages after it (checkpoints/edge_d2n_s16b.pt, step 37,417, not shipped).
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
