@@ -6,7 +6,8 @@
 # the choice), write the int8 recipes (dynamic; dynamic with the AKTG's MatMuls in fp32), track every
 # report set and print one table per set with the paired difference to the shipped int8 file, then apply
 # the ship rules (benchmarks/ship_check.py, the int8 drift read on DRIFT_SETS, default dev/ with 5
-# restarts and the synthetic set: session 14's read). The
+# restarts and the synthetic set: session 14's read; a DRIFT_SETS naming dev_r20 also tracks the candidate's
+# three files on dev/ with 20 restarts, a set read for the drift alone, as session 17's rules ask). The
 # static-head recipe (export/quantize.py --static-convs head) is no longer tracked: it drifted 2.5-2.7 from
 # fp32 on dev/ in sessions 7 and 12 and was never the chosen recipe.
 #
@@ -102,5 +103,18 @@ eval_all matrack $out/matrack_edge.onnx MATrack-$name "$RES"
 eval_all matrack $out/matrack_edge.int8.onnx MATrack-$name-int8 "$RES"
 eval_all matrack $out/gates/matrack_edge.int8.onnx MATrack-$name-int8gates "$RES"
 table "$RES" $name | tee "$RES/table_$name.txt"
-python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "${DRIFT_SETS:-dev_r5,synth}" \
+drift_sets=${DRIFT_SETS:-dev_r5,synth}
+if [[ ",$drift_sets," == *,dev_r20,* ]]; then  # the candidate's own files only: its int8 drift from its fp32
+  files=(MATrack-$name MATrack-$name-int8 MATrack-$name-int8gates)
+  for pair in "$out/matrack_edge.onnx ${files[0]}" "$out/matrack_edge.int8.onnx ${files[1]}" \
+              "$out/gates/matrack_edge.int8.onnx ${files[2]}"; do
+    set -- $pair
+    matrack-rt eval --dataset otb --root $dev --results "$RES/dev" --restarts 20 --tracker matrack --model $1 \
+      --name $2 --workers 2 --quiet
+  done
+  echo "== dev/, 20 restarts (drift only)" | tee -a "$RES/table_$name.txt"
+  matrack-rt report "$RES/dev" --dataset otb --root $dev --restarts 20 --trackers "${files[@]}" --against ${files[0]} \
+    --json "$RES/report_${name}_dev_r20.json" | tee -a "$RES/table_$name.txt"
+fi
+python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "$drift_sets" \
   --json "$RES/ship_check_$name.json"

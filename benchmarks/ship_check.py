@@ -9,7 +9,12 @@ the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json
 ``--shipped`` names the shipped int8 file's result folder the reports were made ``--against`` (default
 MATrack-edge-d3b-int8; candidate.sh takes the same name from ``SHIPPED``). ``--drift-sets`` names the
 sets issue 10's drift is read on (default dev/ one pass and synthetic; ``dev_r5,synth`` reads dev/ with
-5 restarts, the steadier read session 14's rules take: one pass over 7 sequences is chaotic).
+5 restarts, the steadier read session 14's rules take: one pass over 7 sequences is chaotic; ``dev_r20``
+reads it with 20, session 17's read: at 5 restarts the spread of chaotic runs still swamped the quantization
+error, int8_drift_r20_session16.txt).
+
+A drift-only set (``dev_r20``) holds only the candidate's own files (``report --restarts 20 --against
+MATrack-<name>``): it is read for the drift and nothing else, so the shipped file and NanoTrack need no runs on it.
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
 MatMuls in fp32, or ``-int8head``) it judged.
@@ -25,6 +30,7 @@ from pathlib import Path
 SHIPPED, PEER = "MATrack-edge-d3b-int8", "NanoTrackV2"
 DEV_FLOOR, DRIFT_BOUND, SE_FACTOR, TOGETHER_FLOOR = 0.55, 0.01, 2.0, -0.005
 DRIFT_SETS = ("dev", "synth")
+DRIFT_ONLY_SETS = ("dev_r20",)  # read for rule (iv) only: no shipped or NanoTrack rows, not paired against them
 
 
 def drift(reports: dict, int8: str, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) -> dict[str, float]:
@@ -53,9 +59,10 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     if unknown or not drift_sets:
         raise ValueError(f"drift sets {list(drift_sets)}: expected some of {sorted(reports)}")
     cand = pick_recipe(reports, fp32, drift_sets)
-    auc = {s: reports[s][cand]["auc"] for s in reports}
-    peer = {s: reports[s][PEER]["auc"] for s in reports}
-    paired = {s: reports[s][cand]["paired"] for s in reports}
+    rule_sets = [s for s in reports if s not in DRIFT_ONLY_SETS]
+    auc = {s: reports[s][cand]["auc"] for s in rule_sets}
+    peer = {s: reports[s][PEER]["auc"] for s in rule_sets}
+    paired = {s: reports[s][cand]["paired"] for s in rule_sets}
     if any(p["against"] != shipped for p in paired.values()):
         raise ValueError(f"every report must be made with --against {shipped}")
     dark_mean = sum(auc[s] for s in dark_sets) / len(dark_sets)
@@ -79,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", required=True, help="the NAME given to candidate.sh")
     ap.add_argument("--shipped", default=SHIPPED, help="the shipped int8 file's result name")
     ap.add_argument("--drift-sets", default=",".join(DRIFT_SETS),
-                    help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dark_sN, synth)")
+                    help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dev_r20, dark_sN, synth)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     res = Path(args.results)

@@ -320,6 +320,24 @@ def test_ship_check_reads_the_drift_on_the_named_sets(drift_sets, recipe, within
     assert out["rules"]["iv_drift_within_bound"] is within
 
 
+@pytest.mark.parametrize("r20_int8, within", [(0.51, True), (0.525, False), (0.495, False)])
+def test_ship_check_reads_a_drift_only_set_for_rule_iv_alone(r20_int8, within):
+    """dev_r20 holds only the candidate's own rows, paired against its fp32 file: it moves rule (iv) and
+    nothing else (no shipped or NanoTrack rows are needed, and the paired check against the shipped file
+    skips it)."""
+    judge = _load_script("ship_check").judge
+    fp32 = {**_BASE, "dev_r5": 0.53}  # the 5-restart read drifts -3.0
+    reports = _ship_reports(_BASE, fp32, _BASE, _PEER)
+    reports["dev_r20"] = {"MATrack-c": {"auc": 0.51},
+                          "MATrack-c-int8": {"auc": r20_int8, "paired": {"against": "MATrack-c", "mean": 0.0, "sem": 0.0}}}
+    out = judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], drift_sets=("dev_r20", "synth"))
+    assert out["drift"]["dev_r20"] == pytest.approx(r20_int8 - 0.51)
+    assert out["rules"]["iv_drift_within_bound"] is within and "dev_r20" not in out["paired"]
+    assert out["ships_on_accuracy"] is within
+    with_r5 = judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], drift_sets=("dev_r5", "synth"))
+    assert with_r5["rules"]["iv_drift_within_bound"] is False
+
+
 @pytest.mark.parametrize("drift_sets", [(), ("dev_r9",), ("dev", "night")])
 def test_ship_check_refuses_unknown_drift_sets(drift_sets):
     judge = _load_script("ship_check").judge
