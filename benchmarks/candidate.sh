@@ -18,6 +18,7 @@
 # writes them). DARK_SEEDS (default "0 1 2": data/dev_night, data/dev_night_sN) and SYNTH_EVAL (default
 # data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen;
 # SHIPPED (default MATrack-edge-d3b-int8) names the shipped int8 file's rows the tables are paired against.
+# LOST_THRESHOLDS and LOST_SEARCHES (defaults below) widen or narrow the two validation sweeps.
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
@@ -88,10 +89,11 @@ sweep_validation() {  # PREFIX NTC_ABLATION_ARGS...: the four validation sets, t
   wait $bg
 }
 sets() { echo devr5=$out/$1_devr5.json dark0=$out/$1_dark0.json synthval=$out/$1_synthval.json synthval2=$out/$1_synthval2.json; }
-sweep_validation lt --lost-thresholds 0,0.1,0.2,0.3
+sweep_validation lt --lost-thresholds ${LOST_THRESHOLDS:-0,0.1,0.2,0.3}
 thr=$(python benchmarks/choose_lost_search.py $(sets lt) --sweep lost_threshold \
       --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt 2>/dev/null)  # sweep keys read 0.0, 0.1
-sweep_validation ls --lost-thresholds $thr --lost-searches 1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
+searches=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
+sweep_validation ls --lost-thresholds $thr --lost-searches ${LOST_SEARCHES:-$searches}
 search=$(python benchmarks/choose_lost_search.py $(sets ls) --table $out/lost_search.txt 2>/dev/null)
 echo "lost threshold $thr, lost search $search"
 python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \

@@ -434,3 +434,23 @@ def test_tables_prints_each_rows_interval_against_the_peer(tmp_path):
     lines = {ln.split(" |")[0].strip("| "): ln for ln in out.splitlines() if "threads 1 spin" in ln}
     assert "1.30x" in lines["int8 int8-dynamic threads 1 spin True"] and "faster" in lines["int8 int8-dynamic threads 1 spin True"]
     assert "0.70x" in lines["fp32 fp32 threads 1 spin True"] and "slower" in lines["fp32 fp32 threads 1 spin True"]
+
+
+def test_hidden_targets_counts_what_the_tracker_says_while_the_target_is_out(micro_export, tmp_path):
+    import cv2
+
+    _, g1 = micro_export
+    rng = np.random.default_rng(7)
+    root = tmp_path / "set"
+    (root / "data_seq" / "s1").mkdir(parents=True)
+    (root / "anno").mkdir()
+    rows = []
+    for i in range(10):
+        cv2.imwrite(str(root / "data_seq" / "s1" / f"{i + 1:05d}.jpg"), rng.integers(0, 255, (96, 128, 3), np.uint8))
+        rows.append("NaN,NaN,NaN,NaN" if 3 <= i < 7 else "40,30,20,16")
+    (root / "anno" / "s1.txt").write_text("\n".join(rows) + "\n")
+    out = _load_script("hidden_targets").diagnose(str(g1), str(root))
+    assert list(out) == ["s1"]
+    r = out["s1"]
+    assert r["hidden_frames"] == 4 and 0 <= r["ok_while_hidden"] <= 4
+    assert r["frames_to_recover"] is None or 0 <= r["frames_to_recover"] <= 2

@@ -4,7 +4,8 @@ import pytest
 from matrack_rt.errors import InvalidBoxError
 from matrack_rt.eval.metrics import (
     NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS, center_distances,
-    dataset_scores, ope_scores, overlap_ratio, paired_auc_difference, scores_by_size, size_bin_label, success_curve,
+    dataset_scores, hidden_spans, ope_scores, overlap_ratio, paired_auc_difference, reacquisition, scores_by_size,
+    scores_by_visibility, size_bin_label, success_curve,
     target_size_px,
 )
 
@@ -177,3 +178,61 @@ def test_paired_auc_difference(a, b, mean, sem, wins, losses, ties):
 def test_paired_auc_difference_errors(a, b, message):
     with pytest.raises(InvalidBoxError, match=message):
         paired_auc_difference(a, b)
+
+
+@pytest.mark.parametrize("valid, min_frames, spans", [
+    ([1, 1, 1, 1, 1], 3, []),
+    ([1, 1, 0, 0, 0, 1, 1], 3, [(2, 5)]),
+    ([1, 1, 0, 0, 1, 1], 3, []),                      # two frames: shorter than min_frames
+    ([1, 1, 0, 0, 1, 1], 2, [(2, 4)]),
+    ([1, 0, 0, 0, 1, 0, 0, 0], 3, [(1, 4), (5, 8)]),  # one at the end of the sequence too
+    ([0, 0, 0, 1, 1], 2, [(1, 3)]),                   # frame 0 is the init frame, never hidden
+])
+def test_hidden_spans(valid, min_frames, spans):
+    assert hidden_spans(np.array(valid, bool), min_frames) == spans
+
+
+def _boxes(n, at=(10.0, 10.0, 20.0, 20.0)):
+    return np.tile(np.array(at, float), (n, 1))
+
+
+@pytest.mark.parametrize("hits_from, within, reacquired, frames", [
+    (6, 30, 1, [1]),     # the target returns at frame 5; the box is on it one frame later
+    (5, 30, 1, [0]),     # on it at once
+    (None, 30, 0, []),   # never on it again
+    (9, 3, 0, []),       # on it only after the look-ahead
+])
+def test_reacquisition_counts_frames_from_the_return(hits_from, within, reacquired, frames):
+    n = 12
+    gt = _boxes(n)
+    gt[2:5] = np.nan
+    valid = np.isfinite(gt).all(1)
+    pred = _boxes(n, (200.0, 200.0, 20.0, 20.0))
+    pred[:2] = gt[:2]
+    if hits_from is not None:
+        pred[hits_from:] = gt[hits_from:]
+    out = reacquisition(pred, gt, valid, min_hidden=3, within=within)
+    assert out == {"spans": 1, "reacquired": reacquired, "frames": frames}
+
+
+def test_reacquisition_looks_only_up_to_the_next_span_and_checks_lengths():
+    gt = _boxes(14)
+    gt[2:5] = np.nan
+    gt[7:10] = np.nan
+    valid = np.isfinite(gt).all(1)
+    pred = _boxes(14, (200.0, 200.0, 20.0, 20.0))
+    pred[11:] = gt[11:]  # on target only after the second span: the first is not re-acquired
+    assert reacquisition(pred, gt, valid) == {"spans": 2, "reacquired": 1, "frames": [1]}
+    with pytest.raises(InvalidBoxError, match="visibility flags"):
+        reacquisition(pred, gt, valid[:-1])
+
+
+def test_scores_by_visibility_splits_sequences_and_pools_spans():
+    per = [{"auc": 0.8, "hidden_spans": 0, "reacquired": 0, "reacquire_frames": []},
+           {"auc": 0.4, "hidden_spans": 2, "reacquired": 1, "reacquire_frames": [4]},
+           {"auc": 0.2, "hidden_spans": 1, "reacquired": 1, "reacquire_frames": [10]}]
+    out = scores_by_visibility(per)
+    assert out["always_visible"] == {"sequences": 1, "auc": 0.8}
+    assert out["hidden"] == pytest.approx({"sequences": 2, "auc": 0.3, "spans": 3, "reacquired_fraction": 2 / 3,
+                                           "median_frames_to_reacquire": 7.0})
+    assert set(scores_by_visibility(per[:1])) == {"always_visible"}

@@ -11,7 +11,8 @@ torch = pytest.importorskip("torch")
 from matrack_rt.errors import ConfigError  # noqa: E402
 from matrack_rt.model import load_checkpoint, read_checkpoint  # noqa: E402
 from matrack_rt.train import TrainConfig, train  # noqa: E402
-from matrack_rt.train.losses import gaussian_target, siou_loss  # noqa: E402
+from matrack_rt.train.losses import gaussian_target, presence_loss, score_ce, siou_loss  # noqa: E402
+from matrack_rt.train.trainer import stage1_loss  # noqa: E402
 
 TINY_MODEL = {"search_size": 64, "template_size": 32, "embed_dim": 32, "depth": 2, "num_heads": 2,
               "mhb_heads": 2, "aktg_hidden": 8, "head_channels": [16, 8, 8, 8], "ntc_dim": 16}
@@ -52,7 +53,10 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
 
 
 @pytest.mark.parametrize("bad, message", [({"steps": -1}, "steps"), ({"sources": []}, "sources"),
-                                          ({"lerning_rate": 1}, "unknown"), ({"model": "huge"}, "unknown configuration")])
+                                          ({"lerning_rate": 1}, "unknown"), ({"model": "huge"}, "unknown configuration"),
+                                          ({"presence_weight": -1.0}, "presence_weight must be a finite number >= 0"),
+                                          ({"presence_weight": float("nan")}, "presence_weight"),
+                                          ({"ce_weight": True}, "ce_weight")])
 def test_bad_training_config(tmp_path, bad, message):
     with pytest.raises(ConfigError, match=message):
         tiny_config(tmp_path, **bad)
@@ -70,6 +74,55 @@ def test_gaussian_target_peaks_at_the_centre_cell():
     assert float(g.sum()) == pytest.approx(1.0)
     iy, ix = divmod(int(g.argmax()), 8)
     assert (iy, ix) == (6, 2)
+
+
+def _logits_with(f, cells):
+    """(1, 1, f, f) logits of -4 everywhere but the given {(iy, ix): value} cells."""
+    x = torch.full((1, 1, f, f), -4.0)
+    for (iy, ix), v in cells.items():
+        x[0, 0, iy, ix] = v
+    return x
+
+
+@pytest.mark.parametrize("cells, box, visible, expected", [
+    # visible: BCE(logit at the true centre cell (iy 2, ix 1), 1) = softplus(-logit)
+    ({(2, 1): 3.0}, [0.3, 0.6, 0.1, 0.1], 1.0, float(torch.nn.functional.softplus(torch.tensor(-3.0)))),
+    ({(2, 1): -1.0, (0, 0): 5.0}, [0.3, 0.6, 0.1, 0.1], 1.0, float(torch.nn.functional.softplus(torch.tensor(1.0)))),
+    # absent: BCE(highest logit anywhere, 0) = softplus(max)
+    ({(3, 3): 2.0}, [0.0, 0.0, 0.0, 0.0], 0.0, float(torch.nn.functional.softplus(torch.tensor(2.0)))),
+    ({}, [0.0, 0.0, 0.0, 0.0], 0.0, float(torch.nn.functional.softplus(torch.tensor(-4.0)))),
+])
+def test_presence_loss_reads_the_centre_cell_or_the_peak(cells, box, visible, expected):
+    got = presence_loss(_logits_with(4, cells), torch.tensor([box]), torch.tensor([visible]))
+    assert float(got) == pytest.approx(expected, rel=1e-5)
+
+
+def test_softmax_ce_is_blind_to_the_score_level_and_the_presence_term_is_not():
+    """Why presence_weight exists: adding a constant to every logit leaves the paper's CE unchanged, but
+    moves the sigmoid score the lost threshold reads; the presence term penalizes a high score without target."""
+    logits = torch.randn(2, 1, 6, 6)
+    box, vis = torch.tensor([[0.5, 0.5, 0.2, 0.2], [0.0, 0.0, 0.0, 0.0]]), torch.tensor([1.0, 0.0])
+    target = gaussian_target(box.clamp(0, 1), 6)
+    assert torch.allclose(score_ce(logits, target), score_ce(logits + 5.0, target), atol=1e-4)
+    out = lambda lg: {"score_logits": lg, "score_map": torch.sigmoid(lg), "size_map": torch.full((2, 2, 6, 6), 0.2),  # noqa: E731
+                      "offset_map": torch.full((2, 2, 6, 6), 0.5)}
+    batch = {"box": box, "visible": vis}
+    plain, with_presence = tiny_config("unused"), tiny_config("unused", presence_weight=1.0)
+    base, parts = stage1_loss(out(logits), batch, plain)
+    assert "presence" not in parts
+    assert float(stage1_loss(out(logits + 5.0), batch, plain)[0]) == pytest.approx(float(base), rel=1e-4)
+    low, parts = stage1_loss(out(logits - 3.0), batch, with_presence)
+    high, _ = stage1_loss(out(logits + 3.0), batch, with_presence)
+    assert parts["presence"] == pytest.approx(float(presence_loss(logits - 3.0, box, vis)))
+    assert float(low) != pytest.approx(float(high), rel=1e-3)  # the level now counts
+
+
+def test_training_with_the_presence_term_runs_and_logs_it(tmp_path):
+    cfg = tiny_config(tmp_path, steps=4, presence_weight=1.0, ntc={"steps": 0},
+                      jitter={"negative_probability": 0.5})
+    train(cfg)
+    log = [r for r in read_log(tmp_path) if r["stage"] == 1]
+    assert len(log) == 4 and all(r["presence"] > 0 for r in log)
 
 
 DDP_SCRIPT = """

@@ -142,6 +142,54 @@ def size_bin_label(size: float, edges: tuple[float, ...] = SIZE_BIN_EDGES) -> st
     return f">={edges[-1]:g}"
 
 
+def hidden_spans(valid: np.ndarray, min_frames: int = 3) -> list[tuple[int, int]]:
+    """``[start, end)`` of each run of at least ``min_frames`` frames whose target is not visible
+    (``valid`` False: out of view, fully occluded, no box). Frame 0 (the tracker's init) never starts one."""
+    if min_frames < 1:
+        raise InvalidBoxError(f"min_frames must be >= 1, got {min_frames}")
+    hidden = ~np.asarray(valid, bool).reshape(-1)
+    hidden[:1] = False
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], hidden.astype(np.int8), [0]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2]) if b - a >= min_frames]
+
+
+def reacquisition(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, min_hidden: int = 3, within: int = 30,
+                  iou_threshold: float = 0.5) -> dict:
+    """How a tracker finds its target again after it was hidden (ours: OTB/pysot score such frames as
+    misses or hits but say nothing of recovery). For each hidden span (:func:`hidden_spans`), the frames
+    from the target's return until the first frame with IoU > ``iou_threshold``, looked for over the
+    ``within`` frames after the return (and before the next span). Returns ``spans``, ``reacquired``
+    (how many were found again) and ``frames`` (frames to re-acquire, one per re-acquired span)."""
+    iou = overlap_ratio(pred, gt)
+    valid = np.asarray(valid, bool).reshape(-1)
+    if valid.shape[0] != iou.shape[0]:
+        raise InvalidBoxError(f"{valid.shape[0]} visibility flags for {iou.shape[0]} frames; they must match")
+    spans = hidden_spans(valid, min_hidden)
+    frames = []
+    for k, (_, end) in enumerate(spans):
+        stop = min(end + within, spans[k + 1][0] if k + 1 < len(spans) else len(iou))
+        hits = np.flatnonzero(valid[end:stop] & (iou[end:stop] > iou_threshold))
+        if hits.size:
+            frames.append(int(hits[0]))
+    return {"spans": len(spans), "reacquired": len(frames), "frames": frames}
+
+
+def scores_by_visibility(per_sequence: list[dict]) -> dict[str, dict]:
+    """Mean AUC of the sequences whose target is hidden for a while (entries with ``hidden_spans`` > 0)
+    and of the others, with their counts, and over the hidden spans how many were re-acquired
+    (``reacquired_fraction``) and the median frames it took. Entries need ``auc``, ``hidden_spans``,
+    ``reacquired`` and ``reacquire_frames``; groups without sequences are left out."""
+    groups = {"hidden": [s for s in per_sequence if s["hidden_spans"] > 0],
+              "always_visible": [s for s in per_sequence if s["hidden_spans"] == 0]}
+    out = {k: {"sequences": len(v), "auc": float(np.mean([s["auc"] for s in v]))} for k, v in groups.items() if v}
+    if "hidden" in out:
+        spans = sum(s["hidden_spans"] for s in groups["hidden"])
+        found = [f for s in groups["hidden"] for f in s["reacquire_frames"]]
+        out["hidden"].update(spans=spans, reacquired_fraction=sum(s["reacquired"] for s in groups["hidden"]) / spans,
+                             median_frames_to_reacquire=float(np.median(found)) if found else float("nan"))
+    return out
+
+
 def scores_by_size(per_sequence: list[dict], edges: tuple[float, ...] = SIZE_BIN_EDGES) -> dict[str, dict]:
     """Mean AUC / precision of the sequences in each target-size bin (by ``target_size_px``), with
     their count; bins without sequences are left out. Entries need ``auc``, ``precision`` and

@@ -21,7 +21,10 @@ import numpy as np
 
 from ..errors import DatasetError
 from .datasets import Sequence, load_dataset, read_boxes, restart_segments
-from .metrics import dataset_scores, mean_of_runs, ope_scores, paired_auc_difference, scores_by_size, target_size_px
+from .metrics import (
+    dataset_scores, mean_of_runs, ope_scores, paired_auc_difference, reacquisition, scores_by_size, scores_by_visibility,
+    target_size_px,
+)
 from .trackers import TrackerSpec
 
 
@@ -111,7 +114,7 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
     result_dir = Path(result_dir)
     per_seq, frames, seconds = [], 0, 0.0
     for seq in seqs:
-        per_segment = []
+        per_segment, segment_back = [], []
         for s in restart_segments(seq, restarts):
             path = result_dir / f"{s.name}.txt"
             if not path.is_file():
@@ -120,17 +123,24 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
             if len(pred) != len(s):
                 raise DatasetError(f"{path}: {len(pred)} boxes for {len(s)} frames")
             per_segment.append(ope_scores(pred, s.ground_truth))
+            back = reacquisition(pred, s.ground_truth, s.valid_mask())
+            segment_back.append(back)
             tpath = result_dir / f"{s.name}_time.txt"
             if tpath.is_file():
                 t = np.loadtxt(tpath, ndmin=1)
                 frames += len(t) - 1
                 seconds += float(t[1:].sum())
         per_seq.append(mean_of_runs(per_segment))
-        per_seq[-1].update(name=seq.name, target_size_px=target_size_px(seq.ground_truth))
+        per_seq[-1].update(name=seq.name, target_size_px=target_size_px(seq.ground_truth),
+                           hidden_spans=sum(b["spans"] for b in segment_back),
+                           reacquired=sum(b["reacquired"] for b in segment_back),
+                           reacquire_frames=[f for b in segment_back for f in b["frames"]])
     scores = dataset_scores(per_seq)
-    scores["per_sequence"] = [{k: s[k] for k in ("name", "auc", "precision", "norm_precision", "target_size_px")}
+    scores["per_sequence"] = [{k: s[k] for k in ("name", "auc", "precision", "norm_precision", "target_size_px",
+                                                 "hidden_spans", "reacquired")}
                               for s in per_seq]
     scores["by_target_size"] = scores_by_size(per_seq)
+    scores["by_visibility"] = scores_by_visibility(per_seq)
     scores["fps"] = frames / seconds if seconds > 0 else float("nan")
     scores["sequences"] = len(seqs)
     scores["restarts"] = restarts
@@ -190,6 +200,15 @@ def format_breakdown(table: dict[str, dict]) -> str:
     for label, b in table[names[0]]["by_target_size"].items():
         lines.append(f"{label + ' px':<28}{b['sequences']:>8}" + "".join(f"{100 * table[n]['by_target_size'][label]['auc']:>{w[n]}.1f}"
                                                                       for n in names))
+    vis = {n: table[n].get("by_visibility", {}) for n in names}
+    if "hidden" in vis[names[0]]:  # sequences whose target is hidden for a while, and its re-acquisition
+        h = vis[names[0]]["hidden"]
+        lines.append(f"{'target hidden (AUC)':<28}{h['sequences']:>8}" + "".join(f"{100 * vis[n]['hidden']['auc']:>{w[n]}.1f}" for n in names))
+        if "always_visible" in vis[names[0]]:
+            lines.append(f"{'always visible (AUC)':<28}{vis[names[0]]['always_visible']['sequences']:>8}"
+                         + "".join(f"{100 * vis[n]['always_visible']['auc']:>{w[n]}.1f}" for n in names))
+        lines.append(f"{'re-acquired % of spans':<28}{h['spans']:>8}"
+                     + "".join(f"{100 * vis[n]['hidden']['reacquired_fraction']:>{w[n]}.1f}" for n in names))
     return "\n".join(lines)
 
 

@@ -26,6 +26,26 @@ def score_ce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return -(target * F.log_softmax(logits.flatten(1), dim=1)).sum(1)
 
 
+def presence_loss(logits: torch.Tensor, box: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """Mean binary CE of the score logit the runtime thresholds (its sigmoid is the score): 1 at the true
+    centre cell where the target is visible, 0 at the highest cell where it is not.
+
+    Args: ``logits`` (B, 1, F, F); ``box`` (B, 4) normalized cx, cy, w, h (read only where visible);
+    ``visible`` (B,) 1 / 0.
+
+    Interpretation (ours): the softmax CE over positions fixes only the logits' differences, so the level
+    that the lost-target threshold compares with is left untrained; this term sets it, as a detector's
+    objectness does, and reads the same cell as :func:`boxes_at_center` for the positive."""
+    b, _, f, _ = logits.shape
+    flat = logits.flatten(1)
+    ix = (box[:, 0] * f).long().clamp(0, f - 1)
+    iy = (box[:, 1] * f).long().clamp(0, f - 1)
+    at_centre = flat[torch.arange(b, device=flat.device), iy * f + ix]
+    vis = visible > 0
+    pick = torch.where(vis, at_centre, flat.max(1).values)
+    return F.binary_cross_entropy_with_logits(pick, vis.to(pick.dtype))
+
+
 def boxes_at_center(box: torch.Tensor, size_map: torch.Tensor, offset_map: torch.Tensor) -> torch.Tensor:
     """Predicted (cx, cy, w, h) read at the ground-truth centre cell (CenterNet-style regression).
 

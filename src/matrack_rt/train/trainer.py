@@ -29,7 +29,7 @@ from ..model.matrack import ConfidenceView, PredictView
 from .data import JitterConfig, PairDataset, ShardedSampler
 from .prune import prune_head, prune_mlp, pruned_config
 from .losses import (
-    box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, score_ce, siou_loss,
+    box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, presence_loss, score_ce, siou_loss,
 )
 from .sources import build_source
 
@@ -77,6 +77,12 @@ class TrainConfig:
     ce_weight: float = 2.0
     siou_weight: float = 2.0
     l1_weight: float = 0.0
+    # Presence term (ours): BCE on the score logit that the runtime thresholds, 1 at the true centre cell of
+    # a visible target, 0 at the highest cell of a crop without it. The paper's softmax CE over positions is
+    # blind to a constant added to every logit, so without this term nothing trains the sigmoid score's
+    # level that the lost-target threshold reads (session 17: on synthetic sequences whose target leaves the
+    # view, the tracker stayed "ok" on background and look-alikes while the target was out).
+    presence_weight: float = 0.0
     init_from: str = ""  # a timm/MAE/OSTrack/OTETrack ViT checkpoint
     resume_from: str = ""  # a (compact) checkpoint to continue from when out_dir holds no last.pt
     # ImageNet weights for a pretrained stem (config.stem != "patch"), sha256-checked; loaded only
@@ -98,6 +104,10 @@ class TrainConfig:
             raise ConfigError("at least one [[sources]] entry is required")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        for key in ("ce_weight", "siou_weight", "l1_weight", "presence_weight"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"{key} must be a finite number >= 0, got {v!r}")
         if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
             raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
                               f"{self.stem_lr_scale}, {self.time_budget_minutes}")
@@ -240,10 +250,15 @@ def stage1_loss(out: dict, batch: dict, cfg: TrainConfig, world: int = 1) -> tup
     siou = (siou_loss(pred, safe) * vis).sum() / n_vis
     l1 = ((pred - safe).abs().sum(1) * vis).sum() / n_vis
     loss = cfg.ce_weight * ce + cfg.siou_weight * siou + cfg.l1_weight * l1
+    parts = {}
+    if cfg.presence_weight:
+        presence = presence_loss(logits, box, vis)
+        loss = loss + cfg.presence_weight * presence
+        parts["presence"] = presence.item()
     with torch.no_grad():
         iou = (box_iou_cxcywh(decode_argmax(out["score_map"].float(), out["size_map"].float(),
                                             out["offset_map"].float()), safe) * vis).sum() / n_vis
-    return loss, {"ce": ce.item(), "siou": siou.item(), "l1": l1.item(), "iou": iou.item()}
+    return loss, {"ce": ce.item(), "siou": siou.item(), "l1": l1.item(), **parts, "iou": iou.item()}
 
 
 def _out_of_time(deadline: float, world: int, device: torch.device | None = None) -> bool:
