@@ -3,8 +3,8 @@
 # needs it. Prepared here, not yet run (no GPU was lent to the session that wrote it).
 #   here:        python models/pack_gpu_data.py gpu_data        # < 64 MiB, see the script
 #   device call: bash models/gpu_train.sh gpu_data "$OUT"        # carry gpu_data; timeout ~600 s
-# Resumes from $CKPT (default checkpoints/edge_d3n.pt, the committed compact checkpoint of the pruned
-# 3-block model; checkpoints/edge_real.pt for the 6-block one), with that checkpoint's architecture
+# Resumes from $CKPT (default checkpoints/edge_d2n.pt, the shipped 2-block model's compact checkpoint;
+# checkpoints/edge_d3n.pt for the pruned 3-block one), with that checkpoint's architecture
 # (depth, MLP width, head, search floor), trains 8 minutes of wall clock on CUDA in bf16 with big batches,
 # writes $OUT/gpu_stage/last.pt and a compact copy $OUT/gpu_stage.pt to commit as the next $CKPT after
 # checking it on dev/.
@@ -12,7 +12,7 @@ set -euo pipefail
 data="${1:-gpu_data}"
 out="${2:-${OUT:-runs}}"
 minutes="${MINUTES:-8}"
-ckpt="${CKPT:-checkpoints/edge_d3n.pt}"
+ckpt="${CKPT:-checkpoints/edge_d2n.pt}"
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 python -c "import torch, cv2; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.__version__, torch.cuda.get_device_name())"
 step=$(python -c "import torch; print(torch.load('$ckpt', map_location='cpu', weights_only=True)['step'])")
@@ -42,10 +42,12 @@ num_workers = 12
 checkpoint_every = 200
 log_every = 50
 l1_weight = 5.0
+presence_weight = 1.0
 time_budget_minutes = $minutes
 
 [jitter]
 color_jitter = 0.2
+negative_probability = 0.1
 
 [[sources]]
 kind = "otb"
@@ -60,8 +62,8 @@ weight = 2.0
 
 [[sources]]
 kind = "synthetic"
-weight = 1.0
-options = { look_alike_probability = 0.5 }
+weight = 5.0
+options = { look_alike_probability = 0.5, look_alike_near = [1.0, 2.5] }
 
 [ntc]
 steps = 0
