@@ -31,9 +31,9 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 #     comments record them)
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
-#     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800, the config's comments
-#     record each). checkpoints/edge_d2n.pt is the shipped step-29,800 compact (session 14); the config
-#     resumes the line from the stages after it (checkpoints/edge_d2n_s16b.pt, step 37,417, not shipped).
+#     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800 -> 33,500 -> 37,000 ->
+#     40,000, the config's comments record each; the presence term from 37,700). checkpoints/edge_d2n.pt is
+#     the shipped step-40,000 compact (session 17); the config resumes the line from the stage after it.
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
@@ -52,13 +52,15 @@ matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds 
 matrack-rt synth data/synth_night_val2 --sequences 60 --frames 120 --backgrounds mixed --first-seed 3000
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
 bash benchmarks/candidate.sh baselines
-bash benchmarks/candidate.sh $ck rebuild
+# session 17's sweeps and drift read (ship_rule_session17.txt)
+DRIFT_SETS=dev_r20,synth LOST_THRESHOLDS=0,0.1,0.2,0.3,0.4,0.5 \
+  LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20,1.5:3:10:0.5,1.5:3:10:0.5:20 \
+  bash benchmarks/candidate.sh $ck rebuild
 mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   # step 5 times it beside the new files
-for f in matrack_edge.onnx matrack_edge.ntc.onnx matrack_edge.int8.onnx matrack_edge.int8.ntc.onnx; do
-  cp runs/cand_rebuild/$f models/$f
-done
-# the shipped int8 recipe (session 12): every weight MatMul dynamic int8, as candidate.sh wrote it above
-# (for session 11's 3-block files it was `--fp32-gates`; README deviation 24)
+cp runs/cand_rebuild/matrack_edge.onnx runs/cand_rebuild/matrack_edge.ntc.onnx models/
+# the shipped int8 recipe (session 17): the AKTG's MatMuls in fp32, the others dynamic int8, as candidate.sh
+# wrote it above into gates/ (session 12-16's files quantized every MatMul; README deviation 24)
+cp runs/cand_rebuild/gates/matrack_edge.int8.onnx runs/cand_rebuild/gates/matrack_edge.int8.ntc.onnx models/
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
 python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-bf16,openvino-f32 --restarts 5  # the read of deviation 26
 python -m matrack_rt.train --compact $ck checkpoints/edge_d2n.pt
