@@ -123,8 +123,7 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
             if len(pred) != len(s):
                 raise DatasetError(f"{path}: {len(pred)} boxes for {len(s)} frames")
             per_segment.append(ope_scores(pred, s.ground_truth))
-            back = reacquisition(pred, s.ground_truth, s.valid_mask())
-            segment_back.append(back)
+            segment_back.append(reacquisition(pred, s.ground_truth, s.valid_mask()))
             tpath = result_dir / f"{s.name}_time.txt"
             if tpath.is_file():
                 t = np.loadtxt(tpath, ndmin=1)
