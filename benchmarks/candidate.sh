@@ -5,9 +5,9 @@
 # data/synth_night_val and data/synth_night_val2 for both; dev/ one pass proposes the threshold that guards
 # the choice), write the int8 recipes (dynamic; dynamic with the AKTG's MatMuls in fp32), track every
 # report set and print one table per set with the paired difference to the shipped int8 file, then apply
-# the ship rules (benchmarks/ship_check.py, the int8 drift read on DRIFT_SETS, default dev/ with 5
-# restarts and the synthetic set: session 14's read; a DRIFT_SETS naming dev_r20 also tracks the candidate's
-# three files on dev/ with 20 restarts, a set read for the drift alone, as session 17's rules ask). The
+# the ship rules (benchmarks/ship_check.py, the int8 drift read on DRIFT_SETS, default dev/ with 20
+# restarts and the synthetic set: session 17's read; naming dev_r20 tracks the candidate's three files on
+# dev/ with 20 restarts, a set read for the drift alone; DRIFT_SETS=dev_r5,synth is sessions 14-16's). The
 # static-head recipe (export/quantize.py --static-convs head) is no longer tracked: it drifted 2.5-2.7 from
 # fp32 on dev/ in sessions 7 and 12 and was never the chosen recipe.
 #
@@ -18,7 +18,8 @@
 # writes them). DARK_SEEDS (default "0 1 2": data/dev_night, data/dev_night_sN) and SYNTH_EVAL (default
 # data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen;
 # SHIPPED (default MATrack-edge-d3b-int8) names the shipped int8 file's rows the tables are paired against.
-# LOST_THRESHOLDS and LOST_SEARCHES (defaults below) widen or narrow the two validation sweeps.
+# LOST_THRESHOLDS and LOST_SEARCHES (defaults below: session 17's lists; sessions 14-16 swept 0-0.3 and the
+# first eight searches) widen or narrow the two validation sweeps.
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
@@ -89,10 +90,10 @@ sweep_validation() {  # PREFIX NTC_ABLATION_ARGS...: the four validation sets, t
   wait $bg
 }
 sets() { echo devr5=$out/$1_devr5.json dark0=$out/$1_dark0.json synthval=$out/$1_synthval.json synthval2=$out/$1_synthval2.json; }
-sweep_validation lt --lost-thresholds ${LOST_THRESHOLDS:-0,0.1,0.2,0.3}
+sweep_validation lt --lost-thresholds ${LOST_THRESHOLDS:-0,0.1,0.2,0.3,0.4,0.5}
 thr=$(python benchmarks/choose_lost_search.py $(sets lt) --sweep lost_threshold \
       --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt 2>/dev/null)  # sweep keys read 0.0, 0.1
-searches=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20
+searches=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20,1.5:3:10:0.5,1.5:3:10:0.5:20
 sweep_validation ls --lost-thresholds $thr --lost-searches ${LOST_SEARCHES:-$searches}
 search=$(python benchmarks/choose_lost_search.py $(sets ls) --table $out/lost_search.txt 2>/dev/null)
 echo "lost threshold $thr, lost search $search"
@@ -105,7 +106,7 @@ eval_all matrack $out/matrack_edge.onnx MATrack-$name "$RES"
 eval_all matrack $out/matrack_edge.int8.onnx MATrack-$name-int8 "$RES"
 eval_all matrack $out/gates/matrack_edge.int8.onnx MATrack-$name-int8gates "$RES"
 table "$RES" $name | tee "$RES/table_$name.txt"
-drift_sets=${DRIFT_SETS:-dev_r5,synth}
+drift_sets=${DRIFT_SETS:-dev_r20,synth}
 if [[ ",$drift_sets," == *,dev_r20,* ]]; then  # the candidate's own files only: its int8 drift from its fp32
   files=(MATrack-$name MATrack-$name-int8 MATrack-$name-int8gates)
   for pair in "$out/matrack_edge.onnx ${files[0]}" "$out/matrack_edge.int8.onnx ${files[1]}" \

@@ -52,10 +52,7 @@ matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds 
 matrack-rt synth data/synth_night_val2 --sequences 60 --frames 120 --backgrounds mixed --first-seed 3000
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
 bash benchmarks/candidate.sh baselines
-# session 17's sweeps and drift read (ship_rule_session17.txt)
-DRIFT_SETS=dev_r20,synth LOST_THRESHOLDS=0,0.1,0.2,0.3,0.4,0.5 \
-  LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1:1:0:0.3:10,1.5:3:10:0.3:20,1.5:3:10:0.5,1.5:3:10:0.5:20 \
-  bash benchmarks/candidate.sh $ck rebuild
+bash benchmarks/candidate.sh $ck rebuild  # its defaults are session 17's sweeps and drift read
 mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   # step 5 times it beside the new files
 cp runs/cand_rebuild/matrack_edge.onnx runs/cand_rebuild/matrack_edge.ntc.onnx models/
 # the shipped int8 recipe (session 17): the AKTG's MatMuls in fp32, the others dynamic int8, as candidate.sh
