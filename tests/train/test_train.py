@@ -277,6 +277,41 @@ def test_training_search_crops_use_the_runtime_region_floor(min_side, region):
     assert s["template_static"].shape == (cfg.template_size, cfg.template_size, 3)
 
 
+@pytest.mark.parametrize("probability, max_scale, sizes", [
+    (0.0, 3.0, (0.25, 0.25)),    # off: every crop is the tracker's ordinary region (20 px for a 5 px target)
+    (1.0, 1.0, (0.25, 0.25)),    # widened by at most 1x: the same region
+    (1.0, 2.0, (0.125, 0.25)),   # widened by U(1, 2): the target is 1/2 to 1 times its ordinary size
+    (1.0, 3.0, (0.25 / 3, 0.25)),
+])
+def test_wide_search_crops_shrink_the_target_as_the_lost_search_does(probability, max_scale, sizes):
+    import numpy as np
+
+    from matrack_rt.config import get_config
+    from matrack_rt.train.data import JitterConfig, make_sample
+
+    cfg = get_config("edge").replace(search_min_side=16)
+    jit = JitterConfig(search_scale=0, search_center=0, flip_probability=0, blur_probability=0, color_jitter=0,
+                       wide_probability=probability, wide_max_scale=max_scale)
+    frame = np.zeros((200, 200, 3), np.uint8)
+    view = (frame, np.array([100.0, 60.0, 5.0, 5.0]), True)
+    widths = np.array([make_sample([view] * 3, cfg, jit, np.random.default_rng(seed))["box"][2].item()
+                       for seed in range(12)])
+    assert widths.min() >= sizes[0] - 1e-6 and widths.max() <= sizes[1] + 1e-6
+    if sizes[0] < sizes[1]:  # drawn across the range, not pinned to one end
+        assert widths.max() - widths.min() > (sizes[1] - sizes[0]) / 3
+
+
+@pytest.mark.parametrize("field, value", [
+    ("wide_probability", 1.5), ("wide_probability", -0.1), ("wide_max_scale", 0.5), ("negative_probability", 2),
+    ("search_center", -1.0), ("color_jitter", float("nan")), ("flip_probability", True),
+])
+def test_jitter_config_rejects_out_of_range_values(field, value):
+    from matrack_rt.train.data import JitterConfig
+
+    with pytest.raises(ConfigError, match=f"jitter.{field}"):
+        JitterConfig(**{field: value})
+
+
 @pytest.mark.parametrize("min_side, region", [(0, 10), (24, 24), (8, 10)])
 def test_training_template_crops_use_the_runtime_template_floor(min_side, region):
     import numpy as np

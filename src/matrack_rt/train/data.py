@@ -7,6 +7,7 @@ slices of the same global index stream, so one process with batch B*world sees t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 
 from ..config import MATrackConfig
+from ..errors import ConfigError
 from ..geometry import crop, crop_info
 from .sources import Source, View
 
@@ -30,6 +32,24 @@ class JitterConfig:
     blur_probability: float = 0.1
     color_jitter: float = 0.2  # per-crop brightness/contrast/channel-gain jitter amplitude
     negative_probability: float = 0.0  # search crop away from the target (NTC stage)
+    # ours (session 18): with this probability the search region is widened by U(1, wide_max_scale), its
+    # floor and centre jitter with it, as the tracker widens it for a lost target (LostSearch). Measured
+    # before it: at 3x the shipped model found a visible target in 6% of regions (75% at 1x, 47% at 2x).
+    wide_probability: float = 0.0
+    wide_max_scale: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ("flip_probability", "blur_probability", "negative_probability", "wide_probability"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+                raise ConfigError(f"jitter.{name} must be a probability in [0, 1], got {v!r}")
+        for name in ("search_scale", "search_center", "template_scale", "template_center", "color_jitter"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"jitter.{name} must be a finite number >= 0, got {v!r}")
+        v = self.wide_max_scale
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 1:
+            raise ConfigError(f"jitter.wide_max_scale must be a finite number >= 1, got {v!r}")
 
 
 def _jittered_box(box: np.ndarray, scale: float, center: float, rng: np.random.Generator) -> np.ndarray:
@@ -55,13 +75,18 @@ def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: n
         h, w = fx.shape[:2]
         side = np.sqrt(ref[2] * ref[3])
         ref = np.array([rng.uniform(0, w - side), rng.uniform(0, h - side), ref[2], ref[3]])
+    # drawn only when enabled, so configs without wide crops keep their sample streams
+    widen = 1.0
+    if jit.wide_probability and rng.random() < jit.wide_probability:
+        widen = float(rng.uniform(1.0, jit.wide_max_scale))
     crops = []
     for frame, box, size, factor, min_side, sj, cj in (
         (fs, bs, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
          jit.template_center),
         (fd, bd, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
          jit.template_center),
-        (fx, ref, cfg.search_size, cfg.search_factor, cfg.search_min_side, jit.search_scale, jit.search_center),
+        (fx, ref, cfg.search_size, cfg.search_factor * widen, round(cfg.search_min_side * widen), jit.search_scale,
+         jit.search_center * widen),
     ):
         info = crop_info(_jittered_box(box, sj, cj, rng), factor, size, min_side)
         img = crop(frame, info)
