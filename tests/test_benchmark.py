@@ -454,3 +454,36 @@ def test_hidden_targets_counts_what_the_tracker_says_while_the_target_is_out(mic
     r = out["s1"]
     assert r["hidden_frames"] == 4 and 0 <= r["ok_while_hidden"] <= 4
     assert r["frames_to_recover"] is None or 0 <= r["frames_to_recover"] <= 2
+
+
+def test_wide_search_counts_hits_per_widening_factor(micro_export, tmp_path):
+    import cv2
+
+    _, g1 = micro_export
+    rng = np.random.default_rng(11)
+    root = tmp_path / "set"
+    (root / "data_seq" / "s1").mkdir(parents=True)
+    (root / "anno").mkdir()
+    rows = []
+    for i in range(13):
+        cv2.imwrite(str(root / "data_seq" / "s1" / f"{i + 1:05d}.jpg"), rng.integers(0, 255, (96, 128, 3), np.uint8))
+        rows.append("NaN,NaN,NaN,NaN" if i == 7 else "40,30,20,16")
+    (root / "anno" / "s1.txt").write_text("\n".join(rows) + "\n")
+    script = _load_script("wide_search")
+    out = script.measure(str(g1), str(root), every=3)
+    # frames 1, 4, 7 (hidden: skipped), 10: three regions per factor and offset
+    assert [(r["widen"], r["offset"]) for r in out["rows"]] == [(w, o) for w in script.WIDENS for o in script.OFFSETS]
+    assert all(r["regions"] == 3 and 0 <= r["hit_rate"] <= 1 for r in out["rows"])
+
+
+@pytest.mark.parametrize("widen", [1.0, 2.0, 3.0])
+def test_search_region_widens_the_trackers_region(micro_export, widen):
+    from matrack_rt.session import OnnxModel
+    from matrack_rt.tracker import search_region
+
+    m = OnnxModel(micro_export[1], intra_op_threads=1).metadata
+    box = np.array([40.0, 30.0, 20.0, 16.0])
+    base, wide = search_region(box, m), search_region(box, m, widen)
+    assert wide.scale == pytest.approx(base.scale / widen, rel=0.02)  # ceil() of the side: within a px
+    centre = lambda info: info.to_frame(np.array([0, 0, m.search_size, m.search_size]))[:2] + m.search_size / info.scale / 2  # noqa: E731
+    np.testing.assert_allclose(centre(wide), [50.0, 38.0], atol=1e-6)

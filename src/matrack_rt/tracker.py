@@ -27,7 +27,7 @@ from .errors import (
     NotInitializedError,
 )
 from .geometry import (
-    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, rect_from_box,
+    CropInfo, clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, rect_from_box,
     scan_centres,
 )
 from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
@@ -150,6 +150,12 @@ def as_box(box, frame_shape: tuple[int, int]) -> np.ndarray:
     return b
 
 
+def search_region(box, meta: ModelMetadata, widen: float = 1.0) -> CropInfo:
+    """The search crop around ``box``: the model's region (factor and floor) times ``widen`` (the
+    lost search's growth; 1 = the ordinary region). One rule for the tracker and its diagnostics."""
+    return crop_info(box, meta.search_factor * widen, meta.search_size, round(meta.search_min_side * widen))
+
+
 class Tracker:
     """MATrack single-object tracker over onnxruntime (or any :class:`Backend`).
 
@@ -258,7 +264,7 @@ class Tracker:
         ls = self.lost_search
         scanning = ls.scan > 0 and st.lost_frames >= ls.scan
         widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
-        info = crop_info(st.box, m.search_factor * widen, m.search_size, round(m.search_min_side * widen))
+        info = search_region(st.box, m, widen)
         # the window stays on a widened region: measured on dev/ and a synthetic validation set,
         # dropping it there let look-alikes far from the last box win more often
         window = self.window
