@@ -48,6 +48,8 @@ time_budget_minutes = $minutes
 [jitter]
 color_jitter = 0.2
 negative_probability = 0.1
+wide_probability = 0.15
+wide_max_scale = 3.0
 
 [[sources]]
 kind = "otb"

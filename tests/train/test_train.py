@@ -356,3 +356,20 @@ def test_compact_with_fewer_blocks_keeps_a_prefix_and_fine_tunes(tmp_path, depth
     train(tiny_config(tmp_path / "b", steps=6, ntc={"steps": 0}, model_overrides=over,
                       resume_from=str(tmp_path / "small.pt")))
     assert [r["step"] for r in read_log(tmp_path / "b")] == [5, 6]
+
+
+def test_the_gpu_training_script_writes_a_valid_config():
+    """models/gpu_train.sh has never run on a GPU here: its TOML must at least parse and validate."""
+    import re
+    import tomllib
+
+    root = Path(__file__).resolve().parents[2]
+    script = (root / "models" / "gpu_train.sh").read_text()
+    body = re.search(r'cat > "\$out/gpu.toml" <<TOML\n(.*?)\nTOML\n', script, re.S).group(1)
+    values = {"overrides": "depth = 2, mlp_ratio = 2.0", "out": "/tmp/x", "ckpt": "checkpoints/edge_d2n.pt",
+              "((step + 3000))": "43000", "minutes": "8", "data": "/tmp/gpu_data"}
+    for key, value in values.items():
+        body = body.replace("$" + key, value)
+    assert "$" not in body, body
+    cfg = TrainConfig.from_dict(tomllib.loads(body))
+    assert cfg.device == "cuda" and cfg.presence_weight > 0 and cfg.jitter.wide_probability > 0
