@@ -24,9 +24,9 @@ import numpy as np
 
 from matrack_rt.eval.datasets import load_dataset
 from matrack_rt.eval.metrics import overlap_ratio
-from matrack_rt.geometry import crop, crop_info, cxcywh_to_xywh, decode_peak
+from matrack_rt.geometry import crop, cxcywh_to_xywh, decode_peak
 from matrack_rt.session import OnnxModel, encode_templates
-from matrack_rt.tracker import search_region
+from matrack_rt.tracker import search_region, template_region
 
 WIDENS = (1.0, 1.5, 2.0, 3.0)
 OFFSETS = (0.0, 0.25)  # of the region's side
@@ -54,7 +54,7 @@ def measure(model_path: str, root: str, dataset: str = "uavdark135", every: int 
     for seq in load_dataset(dataset, root):
         valid = seq.valid_mask()
         first = cv2.imread(seq.frames[0])
-        t = crop(first, crop_info(seq.ground_truth[0], m.template_factor, m.template_size, m.template_min_side))[None]
+        t = crop(first, template_region(seq.ground_truth[0], m))[None]
         tokens = encode_templates(model, t, t)
         for i in range(1, len(seq), every):
             if not valid[i]:

@@ -436,19 +436,24 @@ def test_tables_prints_each_rows_interval_against_the_peer(tmp_path):
     assert "0.70x" in lines["fp32 fp32 threads 1 spin True"] and "slower" in lines["fp32 fp32 threads 1 spin True"]
 
 
-def test_hidden_targets_counts_what_the_tracker_says_while_the_target_is_out(micro_export, tmp_path):
+def _noise_sequence(root: Path, frames: int, hidden: range, seed: int) -> Path:
+    """A one-sequence UAVDark135-layout set of random frames, the target at (40, 30, 20, 16) except on
+    the ``hidden`` frames (NaN boxes, as matrack-rt synth writes them)."""
     import cv2
 
-    _, g1 = micro_export
-    rng = np.random.default_rng(7)
-    root = tmp_path / "set"
+    rng = np.random.default_rng(seed)
     (root / "data_seq" / "s1").mkdir(parents=True)
     (root / "anno").mkdir()
-    rows = []
-    for i in range(10):
+    for i in range(frames):
         cv2.imwrite(str(root / "data_seq" / "s1" / f"{i + 1:05d}.jpg"), rng.integers(0, 255, (96, 128, 3), np.uint8))
-        rows.append("NaN,NaN,NaN,NaN" if 3 <= i < 7 else "40,30,20,16")
+    rows = ["NaN,NaN,NaN,NaN" if i in hidden else "40,30,20,16" for i in range(frames)]
     (root / "anno" / "s1.txt").write_text("\n".join(rows) + "\n")
+    return root
+
+
+def test_hidden_targets_counts_what_the_tracker_says_while_the_target_is_out(micro_export, tmp_path):
+    _, g1 = micro_export
+    root = _noise_sequence(tmp_path / "set", 10, range(3, 7), seed=7)
     out = _load_script("hidden_targets").diagnose(str(g1), str(root))
     assert list(out) == ["s1"]
     r = out["s1"]
@@ -457,18 +462,8 @@ def test_hidden_targets_counts_what_the_tracker_says_while_the_target_is_out(mic
 
 
 def test_wide_search_counts_hits_per_widening_factor(micro_export, tmp_path):
-    import cv2
-
     _, g1 = micro_export
-    rng = np.random.default_rng(11)
-    root = tmp_path / "set"
-    (root / "data_seq" / "s1").mkdir(parents=True)
-    (root / "anno").mkdir()
-    rows = []
-    for i in range(13):
-        cv2.imwrite(str(root / "data_seq" / "s1" / f"{i + 1:05d}.jpg"), rng.integers(0, 255, (96, 128, 3), np.uint8))
-        rows.append("NaN,NaN,NaN,NaN" if i == 7 else "40,30,20,16")
-    (root / "anno" / "s1.txt").write_text("\n".join(rows) + "\n")
+    root = _noise_sequence(tmp_path / "set", 13, range(7, 8), seed=11)
     script = _load_script("wide_search")
     out = script.measure(str(g1), str(root), every=3)
     # frames 1, 4, 7 (hidden: skipped), 10: three regions per factor and offset

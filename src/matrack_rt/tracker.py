@@ -156,6 +156,11 @@ def search_region(box, meta: ModelMetadata, widen: float = 1.0) -> CropInfo:
     return crop_info(box, meta.search_factor * widen, meta.search_size, round(meta.search_min_side * widen))
 
 
+def template_region(box, meta: ModelMetadata) -> CropInfo:
+    """The template crop around ``box`` (the model's template factor, size and floor)."""
+    return crop_info(box, meta.template_factor, meta.template_size, meta.template_min_side)
+
+
 class Tracker:
     """MATrack single-object tracker over onnxruntime (or any :class:`Backend`).
 
@@ -330,5 +335,4 @@ class Tracker:
 
     # --- internals -------------------------------------------------------------------------------
     def _template(self, img: np.ndarray, box: np.ndarray) -> np.ndarray:
-        m = self._meta
-        return crop(img, crop_info(box, m.template_factor, m.template_size, m.template_min_side))[None]
+        return crop(img, template_region(box, self._meta))[None]
