@@ -19,7 +19,11 @@
 # data/synth_night_eval) pick other report sets, e.g. fresh frames for files whose results were seen;
 # SHIPPED (default MATrack-edge-d3b-int8) names the shipped int8 file's rows the tables are paired against.
 # LOST_THRESHOLDS and LOST_SEARCHES (defaults below: session 17's lists; sessions 14-16 swept 0-0.3 and the
-# first eight searches) widen or narrow the two validation sweeps.
+# first eight searches) widen or narrow the two validation sweeps. RECIPES (default "int8 int8gates") names the
+# int8 recipes written and tracked: int8 (every MatMul dynamic), int8gates (the AKTG's MatMuls fp32), int8pc
+# (every MatMul dynamic, one weight scale per output column; session 19). HELDOUT (default: none) names a
+# further synthetic set, e.g. data/synth_night_eval, tracked into RESULTS/heldout by every file and read by
+# ship_check.py for the int8 drift alone (session 18 judged that drift by hand); the baselines need it too.
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
@@ -28,7 +32,12 @@ dev=../shared/data/real/dev
 shipped=${SHIPPED:-MATrack-edge-d3b-int8}
 seeds=${DARK_SEEDS:-0 1 2} synth=${SYNTH_EVAL:-data/synth_night_eval}
 dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
-for d in data/dev_night data/synth_night_val data/synth_night_val2 "$synth" $(for sd in $seeds; do dark $sd; done); do
+heldout=${HELDOUT:-} recipes=${RECIPES:-int8 int8gates}
+declare -A recipe_dir=([int8]=. [int8gates]=gates [int8pc]=pc) recipe_flags=([int8]="" [int8gates]=--fp32-gates [int8pc]=--per-channel)
+for r in $recipes; do
+  [ -n "${recipe_dir[$r]:-}" ] || { echo "candidate.sh: unknown recipe '$r' in RECIPES (expected int8, int8gates, int8pc)" >&2; exit 2; }
+done
+for d in data/dev_night data/synth_night_val data/synth_night_val2 "$synth" $heldout $(for sd in $seeds; do dark $sd; done); do
   [ -d $d ] || { echo "candidate.sh: $d is missing (see models/build_default.sh steps 2-3)" >&2; exit 2; }
 done
 
@@ -42,6 +51,7 @@ eval_all() {  # TRACKER MODEL NAME RESULTS
     matrack-rt eval --dataset uavdark135 --root "$(dark $sd)" --results "$res/dark_s$sd" "${common[@]}"
   done
   matrack-rt eval --dataset synthetic --root "$synth" --results "$res/synth" "${common[@]}"
+  [ -z "$heldout" ] || matrack-rt eval --dataset synthetic --root "$heldout" --results "$res/heldout" "${common[@]}"
 }
 
 table() {  # RESULTS NAME: one table per set, its JSON in RESULTS/report_NAME_<set>.json (benchmarks/ship_check.py)
@@ -99,19 +109,26 @@ search=$(python benchmarks/choose_lost_search.py $(sets ls) --table $out/lost_se
 echo "lost threshold $thr, lost search $search"
 python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \
   --update-band 0.3,0.8 --lost-search ${search//:/,}
-python export/quantize.py $out/matrack_edge.onnx --int8-dynamic
-mkdir -p $out/gates && cp $out/matrack_edge.onnx $out/matrack_edge.ntc.onnx $out/gates/
-python export/quantize.py $out/gates/matrack_edge.onnx --int8-dynamic --fp32-gates
-eval_all matrack $out/matrack_edge.onnx MATrack-$name "$RES"
-eval_all matrack $out/matrack_edge.int8.onnx MATrack-$name-int8 "$RES"
-eval_all matrack $out/gates/matrack_edge.int8.onnx MATrack-$name-int8gates "$RES"
+# each recipe in its own folder beside a copy of the fp32 pair (quantize.py writes next to its input)
+files=(MATrack-$name) paths=($out/matrack_edge.onnx)
+for r in $recipes; do
+  d=$out/${recipe_dir[$r]}
+  [ "$d" = $out/. ] || { mkdir -p $d && cp $out/matrack_edge.onnx $out/matrack_edge.ntc.onnx $d/; }
+  python export/quantize.py $d/matrack_edge.onnx --int8-dynamic ${recipe_flags[$r]}
+  files+=(MATrack-$name-$r) paths+=($d/matrack_edge.int8.onnx)
+done
+for i in "${!files[@]}"; do eval_all matrack ${paths[$i]} ${files[$i]} "$RES"; done
 table "$RES" $name | tee "$RES/table_$name.txt"
 drift_sets=${DRIFT_SETS:-dev_r20,synth}
+if [ -n "$heldout" ]; then  # every file against the shipped int8 file; ship_check.py reads the drift alone
+  echo "== held-out synthetic ($heldout; drift only)" | tee -a "$RES/table_$name.txt"
+  matrack-rt report "$RES/heldout" --dataset synthetic --root "$heldout" --against $shipped \
+    --json "$RES/report_${name}_heldout.json" | tee -a "$RES/table_$name.txt"
+  drift_sets=$drift_sets,heldout
+fi
 if [[ ",$drift_sets," == *,dev_r20,* ]]; then  # the candidate's own files only: its int8 drift from its fp32
-  files=(MATrack-$name MATrack-$name-int8 MATrack-$name-int8gates)
-  for pair in "$out/matrack_edge.onnx ${files[0]}" "$out/matrack_edge.int8.onnx ${files[1]}" \
-              "$out/gates/matrack_edge.int8.onnx ${files[2]}"; do
-    set -- $pair
+  for i in "${!files[@]}"; do
+    set -- ${paths[$i]} ${files[$i]}
     matrack-rt eval --dataset otb --root $dev --results "$RES/dev" --restarts 20 --tracker matrack --model $1 \
       --name $2 --workers 2 --quiet
   done

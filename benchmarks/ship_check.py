@@ -13,11 +13,13 @@ sets issue 10's drift is read on (default dev/ one pass and synthetic; ``dev_r5,
 reads it with 20, session 17's read: at 5 restarts the spread of chaotic runs still swamped the quantization
 error, int8_drift_r20_session16.txt).
 
-A drift-only set (``dev_r20``) holds only the candidate's own files (``report --restarts 20 --against
-MATrack-<name>``): it is read for the drift and nothing else, so the shipped file and NanoTrack need no runs on it.
+A drift-only set (``dev_r20``, ``heldout``) is read for the drift and nothing else: ``dev_r20`` holds only the
+candidate's own files (``report --restarts 20 --against MATrack-<name>``), so the shipped file and NanoTrack need
+no runs on it; ``heldout`` is candidate.sh's HELDOUT set (session 19: the issue's held-out synthetic set, where
+session 18's int8 files drifted beyond the bound and the rule was read by hand).
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
-MatMuls in fp32, or ``-int8head``) it judged.
+MatMuls in fp32, ``-int8pc`` with per-channel weight scales, or ``-int8head``) it judged.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from pathlib import Path
 SHIPPED, PEER = "MATrack-edge-d3b-int8", "NanoTrackV2"
 DEV_FLOOR, DRIFT_BOUND, SE_FACTOR, TOGETHER_FLOOR = 0.55, 0.01, 2.0, -0.005
 DRIFT_SETS = ("dev", "synth")
-DRIFT_ONLY_SETS = ("dev_r20",)  # read for rule (iv) only: no shipped or NanoTrack rows, not paired against them
+DRIFT_ONLY_SETS = ("dev_r20", "heldout")  # read for rule (iv) only: not paired against the shipped file, no floors
 
 
 def drift(reports: dict, int8: str, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) -> dict[str, float]:
@@ -40,9 +42,9 @@ def drift(reports: dict, int8: str, fp32: str, sets: tuple[str, ...] = DRIFT_SET
 
 def pick_recipe(reports: dict, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) -> str:
     """Rule 2: the recipe whose |drift| is within the bound on every drift set, in this order: the AKTG in
-    fp32 (session 11's shipped recipe), all MatMuls dynamic (session 12's), the static head; else the one with
-    the smaller largest |drift|."""
-    recipes = [f"{fp32}-int8gates", f"{fp32}-int8", f"{fp32}-int8head"]
+    fp32 (session 11's shipped recipe), all MatMuls dynamic (session 12's), all MatMuls with per-channel
+    weight scales (session 19's third), the static head; else the one with the smallest largest |drift|."""
+    recipes = [f"{fp32}-int8gates", f"{fp32}-int8", f"{fp32}-int8pc", f"{fp32}-int8head"]
     worst = {r: max(abs(v) for v in drift(reports, r, fp32, sets).values()) for r in recipes if r in reports["dev"]}
     within = [r for r in worst if worst[r] <= DRIFT_BOUND]
     return within[0] if within else min(worst, key=worst.get)
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--name", required=True, help="the NAME given to candidate.sh")
     ap.add_argument("--shipped", default=SHIPPED, help="the shipped int8 file's result name")
     ap.add_argument("--drift-sets", default=",".join(DRIFT_SETS),
-                    help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dev_r20, dark_sN, synth)")
+                    help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dev_r20, heldout, dark_sN, synth)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     res = Path(args.results)

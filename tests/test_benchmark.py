@@ -250,7 +250,7 @@ def test_choose_lost_threshold_from_the_threshold_sweeps(tmp_path, guard, chosen
 
 
 def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float = 0.01, head: dict | None = None,
-                  gates: dict | None = None):
+                  gates: dict | None = None, pc: dict | None = None):
     """Per-set report JSONs as ``matrack-rt report --against MATrack-edge-d3b-int8 --json`` writes them:
     AUC in [0, 1] per set for the candidate int8 (its paired gap to the shipped file = the AUC difference,
     standard error ``se``), its fp32, the shipped int8 and NanoTrack."""
@@ -268,6 +268,8 @@ def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float =
             reports[s]["MATrack-c-int8head"] = row(head[s], gap(head[s], shipped[s]))
         if gates:
             reports[s]["MATrack-c-int8gates"] = row(gates[s], gap(gates[s], shipped[s]))
+        if pc:
+            reports[s]["MATrack-c-int8pc"] = row(pc[s], gap(pc[s], shipped[s]))
     return reports
 
 
@@ -304,6 +306,12 @@ def test_ship_check_picks_the_recipe_within_the_drift_bound():
     assert out["recipe"] == "MATrack-c-int8gates"
     out = judge(_ship_reports(fp32, fp32, _BASE, _PEER, gates=_BASE), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
     assert out["recipe"] == "MATrack-c-int8"
+    # the per-channel recipe comes third: taken when the first two drift, passed over when one holds
+    out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER, gates=_BASE, pc=fp32, head=fp32), "MATrack-c",
+                ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["recipe"] == "MATrack-c-int8pc" and out["rules"]["iv_drift_within_bound"] is True
+    out = judge(_ship_reports(fp32, fp32, _BASE, _PEER, gates=_BASE, pc=fp32), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
+    assert out["recipe"] == "MATrack-c-int8"
 
 
 @pytest.mark.parametrize("drift_sets, recipe, within", [
@@ -320,19 +328,20 @@ def test_ship_check_reads_the_drift_on_the_named_sets(drift_sets, recipe, within
     assert out["rules"]["iv_drift_within_bound"] is within
 
 
+@pytest.mark.parametrize("only_set", ["dev_r20", "heldout"])
 @pytest.mark.parametrize("r20_int8, within", [(0.51, True), (0.525, False), (0.495, False)])
-def test_ship_check_reads_a_drift_only_set_for_rule_iv_alone(r20_int8, within):
-    """dev_r20 holds only the candidate's own rows, paired against its fp32 file: it moves rule (iv) and
-    nothing else (no shipped or NanoTrack rows are needed, and the paired check against the shipped file
-    skips it)."""
+def test_ship_check_reads_a_drift_only_set_for_rule_iv_alone(r20_int8, within, only_set):
+    """dev_r20 holds only the candidate's own rows, paired against its fp32 file; heldout (candidate.sh's
+    HELDOUT) is paired against another file than the shipped one here: either moves rule (iv) and nothing else
+    (no shipped or NanoTrack rows are needed, and the paired check against the shipped file skips it)."""
     judge = _load_script("ship_check").judge
     fp32 = {**_BASE, "dev_r5": 0.53}  # the 5-restart read drifts -3.0
     reports = _ship_reports(_BASE, fp32, _BASE, _PEER)
-    reports["dev_r20"] = {"MATrack-c": {"auc": 0.51},
-                          "MATrack-c-int8": {"auc": r20_int8, "paired": {"against": "MATrack-c", "mean": 0.0, "sem": 0.0}}}
-    out = judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], drift_sets=("dev_r20", "synth"))
-    assert out["drift"]["dev_r20"] == pytest.approx(r20_int8 - 0.51)
-    assert out["rules"]["iv_drift_within_bound"] is within and "dev_r20" not in out["paired"]
+    reports[only_set] = {"MATrack-c": {"auc": 0.51},
+                         "MATrack-c-int8": {"auc": r20_int8, "paired": {"against": "MATrack-c", "mean": 0.0, "sem": 0.0}}}
+    out = judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], drift_sets=(only_set, "synth"))
+    assert out["drift"][only_set] == pytest.approx(r20_int8 - 0.51)
+    assert out["rules"]["iv_drift_within_bound"] is within and only_set not in out["paired"]
     assert out["ships_on_accuracy"] is within
     with_r5 = judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], drift_sets=("dev_r5", "synth"))
     assert with_r5["rules"]["iv_drift_within_bound"] is False
@@ -482,3 +491,14 @@ def test_search_region_widens_the_trackers_region(micro_export, widen):
     assert wide.scale == pytest.approx(base.scale / widen, rel=0.02)  # ceil() of the side: within a px
     centre = lambda info: info.to_frame(np.array([0, 0, m.search_size, m.search_size]))[:2] + m.search_size / info.scale / 2  # noqa: E731
     np.testing.assert_allclose(centre(wide), [50.0, 38.0], atol=1e-6)
+
+
+@pytest.mark.parametrize("recipes, message", [
+    ("int8 int8gates int8fast", "unknown recipe 'int8fast' in RECIPES"),  # refused before any file is read
+    ("int8 int8pc", "data/dev_night is missing"),                         # known recipes: on to the data check
+])
+def test_candidate_script_checks_its_recipes_first(tmp_path, recipes, message):
+    run = subprocess.run(["bash", str(ROOT / "benchmarks" / "candidate.sh"), "ckpt.pt", "x"], cwd=tmp_path,
+                         env={"PATH": "/usr/bin:/bin", "RECIPES": recipes}, capture_output=True, text=True)
+    assert run.returncode == 2 and message in run.stderr
+    assert not any(tmp_path.iterdir())  # nothing written

@@ -12,7 +12,7 @@ from matrack_rt.errors import ConfigError  # noqa: E402
 from matrack_rt.model import load_checkpoint, read_checkpoint  # noqa: E402
 from matrack_rt.train import TrainConfig, train  # noqa: E402
 from matrack_rt.train.losses import gaussian_target, presence_loss, score_ce, siou_loss  # noqa: E402
-from matrack_rt.train.trainer import stage1_loss  # noqa: E402
+from matrack_rt.train.trainer import cpu_flags, stage1_loss, use_bf16  # noqa: E402
 
 TINY_MODEL = {"search_size": 64, "template_size": 32, "embed_dim": 32, "depth": 2, "num_heads": 2,
               "mhb_heads": 2, "aktg_hidden": 8, "head_channels": [16, 8, 8, 8], "ntc_dim": 16}
@@ -201,6 +201,30 @@ def test_lr_schedule(step, warm_from, expected):
     from matrack_rt.train.trainer import _lr_at
 
     assert _lr_at(1.0, step, 100, 4, 0.8, 0.1, warm_from) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("requested, device, flags, expected", [
+    (True, "cpu", frozenset({"avx2", "amx_bf16"}), True),       # AMX: native bf16, kept
+    (True, "cpu", frozenset({"avx512f", "avx512_bf16"}), True),
+    (True, "cpu", frozenset({"avx2", "fma"}), False),           # AVX2 only: emulated, fp32 instead
+    (True, "cpu", frozenset({"avx512f", "avx512bw"}), False),   # AVX-512 without its bf16 extension
+    (True, "cpu", None, True),                                  # flags unknown: as asked
+    (True, "cuda", frozenset({"avx2"}), True),                  # a GPU does not read the CPU's flags
+    (False, "cpu", frozenset({"amx_bf16"}), False),             # never turned on where it was not asked
+])
+def test_bf16_autocast_only_where_the_cpu_runs_it_natively(requested, device, flags, expected):
+    assert use_bf16(requested, device, flags) is expected
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("processor\t: 0\nflags\t\t: fpu avx2 amx_bf16\n\nprocessor\t: 1\nflags\t\t: fpu\n", {"fpu", "avx2", "amx_bf16"}),
+    ("processor\t: 0\nFeatures\t: fp asimd bf16\n", None),   # an ARM cpuinfo names them otherwise
+])
+def test_cpu_flags_reads_the_first_cpu(tmp_path, text, expected):
+    path = tmp_path / "cpuinfo"
+    path.write_text(text)
+    assert cpu_flags(path) == (frozenset(expected) if expected is not None else None)
+    assert cpu_flags(tmp_path / "missing") is None
 
 
 def test_stem_weights_need_a_pretrained_stem(tmp_path):

@@ -269,6 +269,34 @@ def _out_of_time(deadline: float, world: int, device: torch.device | None = None
     return bool(flag.item())
 
 
+# CPU flags with native bf16 matmuls (oneDNN's AMX and AVX512-BF16 kernels). Without them bf16 autocast is
+# emulated: on an AVX2 host (AMD EPYC, session 19) a 1024^2 bf16 matmul ran 60x slower than fp32 and a training
+# step took 27.7 s (beside data generation) against 2.1 s in fp32; on the AMX host bf16 was the faster setting.
+NATIVE_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
+
+
+def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> frozenset[str] | None:
+    """The first CPU's feature flags, or None where they cannot be read (not Linux)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            return frozenset(value.split())
+    return None
+
+
+def use_bf16(requested: bool, device_type: str, flags: frozenset[str] | None) -> bool:
+    """bf16 autocast where it was asked for and runs natively: always on a GPU, on a CPU only with one of
+    NATIVE_BF16_FLAGS (unknown flags: as asked). ``bf16`` is a speed setting, so where it would be emulated the
+    step runs in fp32 instead (the caller says so)."""
+    if not requested or device_type != "cpu" or flags is None:
+        return requested
+    return bool(flags & NATIVE_BF16_FLAGS)
+
+
 def _log(path: Path, record: dict) -> None:
     with open(path, "a") as fh:
         fh.write(json.dumps(record) + "\n")
@@ -298,6 +326,10 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
     def on_device(batch: dict) -> dict:
         return {k: v.to(device, non_blocking=True) for k, v in batch.items()} if device.type != "cpu" else batch
 
+    bf16 = use_bf16(cfg.bf16, device.type, cpu_flags())
+    if cfg.bf16 and not bf16 and rank == 0:
+        print(f"bf16 = true, but this CPU has none of {sorted(NATIVE_BF16_FLAGS)}: bf16 would be emulated "
+              "(many times slower), so training runs in fp32")
     deadline = time.time() + cfg.time_budget_minutes * 60 if cfg.time_budget_minutes else math.inf
     if cfg.init_from:
         report = load_pretrained_vit(model, torch.load(cfg.init_from, map_location="cpu", weights_only=True))
@@ -359,8 +391,8 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             batch = on_device(next(batches))
-            # bf16 autocast on either device (on the CPU it was the fastest here; on GPUs it is native)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            # bf16 autocast on either device where it is native (use_bf16)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = net(batch["template_static"], batch["template_dynamic"], batch["search"])
             loss, parts = stage1_loss(pred, batch, cfg, world)
             opt.zero_grad(set_to_none=True)
@@ -404,7 +436,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         t0, done0 = time.time(), done
         while step < nc.steps and done < budget and not _out_of_time(deadline, world, device):
             batch = on_device(next(batches))
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = model.predict(batch["template_static"], batch["template_dynamic"], batch["search"])
             box = decode_argmax(pred["score_map"].float(), pred["size_map"].float(), pred["offset_map"].float())
             iou = box_iou_cxcywh(box, batch["box"])
