@@ -86,6 +86,12 @@ def test_backends_check_the_pair(kind, micro_export, edge_export, tmp_path):
         make_backend("tensorrt", g1)
 
 
+def _openvino_runs_bf16() -> bool:
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
 @pytest.mark.parametrize("engine, cls, precision", [
     ("onnxruntime", OnnxModel, None),
     ("opencv", OpenCVDnnBackend, "f32"),
@@ -98,6 +104,11 @@ def test_engine_model_builds_the_named_engine(engine, cls, precision, micro_expo
     from matrack_rt.backends import engine_model
 
     _, g1 = micro_export
+    if precision == "bf16" and not _openvino_runs_bf16():
+        # OpenVINO would compile f32 for the bf16 hint here (no AMX / AVX512-BF16): refused, not mislabelled
+        with pytest.raises(ConfigError, match="as f32, not bf16, on this CPU.*use openvino-f32"):
+            engine_model(engine, g1, threads=1)
+        return
     model = engine_model(engine, g1, threads=1)
     assert isinstance(model, cls)
     assert getattr(model, "precision", None) == precision

@@ -110,6 +110,13 @@ class OpenVINOBackend:
             self._g2 = core.compile_model(str(self.ntc_path), device, {**config, "INFERENCE_NUM_THREADS": 1})
         except RuntimeError as exc:
             raise ModelFileError(f"OpenVINO cannot compile {self.path.name}: {exc}") from exc
+        ran = _precision_name(self._g1.get_property("INFERENCE_PRECISION_HINT"))
+        if ran != precision:
+            # OpenVINO takes the hint as a wish: on a CPU without native bf16 (no AMX/AVX512-BF16, e.g. an
+            # AVX2-only EPYC) it compiles f32, and an engine check read there would be labelled bf16 wrongly
+            raise ConfigError(f"OpenVINO compiles {self.path.name} as {ran}, not {precision}, on this CPU "
+                              f"(its CPU plugin lists {core.get_property(device, 'OPTIMIZATION_CAPABILITIES')}); "
+                              f"use openvino-{ran}")
         self._req1, self._req2 = self._g1.create_infer_request(), self._g2.create_infer_request()
         self._out1 = [self._g1.output(n) for n in GRAPH1_OUTPUTS]
         self._out2 = [self._g2.output(n) for n in GRAPH2_OUTPUTS]
@@ -124,6 +131,12 @@ class OpenVINOBackend:
                                                         template_dynamic))))
         conf, tokens = (res[o] for o in self._out2)
         return float(np.asarray(conf).reshape(-1)[0]), np.array(tokens)
+
+
+def _precision_name(element_type) -> str:
+    """OpenVINO's element type as this module spells precisions (``<Type: 'float32'>`` -> ``f32``)."""
+    name = str(getattr(element_type, "get_type_name", lambda: element_type)())
+    return {"f32": "f32", "float32": "f32", "bf16": "bf16", "bfloat16": "bf16"}.get(name, name)
 
 
 def make_backend(kind: str, path, **options):
