@@ -225,8 +225,12 @@ def _int8_matmuls(model: Path, out: Path, per_channel: bool, static_convs: tuple
         skip = _gate_matmuls(pre) if fp32_gates else []
         if fp32_gates and not skip:
             raise SystemExit(f"{model}: no AKTG MatMuls (under {GATE_SCOPES}) to keep in fp32")
+        # per-channel weights fill each column's int8 range, so on x86 CPUs without VNNI/AMX (AVX2's u8s8 pair
+        # sums are 16-bit) they saturate: measured on an AVX2 EPYC, mean IoU to fp32 0.981 against 0.994
+        # per-tensor, and the maps off by 0.09. 7-bit weights (onnxruntime's reduce_range, which its docs advise
+        # for per-channel on non-VNNI machines) cannot saturate there, so the file behaves alike on every CPU.
         quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
-                         per_channel=per_channel, nodes_to_exclude=skip)
+                         per_channel=per_channel, reduce_range=per_channel, nodes_to_exclude=skip)
 
 
 def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str, ...] = (), calib_frames: int = 200,

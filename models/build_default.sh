@@ -32,9 +32,8 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
 #     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800 -> 33,500 -> 37,000 ->
-#     40,000 -> 43,000 -> 44,000 -> 45,500, the config's comments record each; the presence term from 37,700,
-#     wide search crops from 41,000). checkpoints/edge_d2n.pt is the shipped step-45,500 compact (session 19);
-#     the config resumes the line from the stage after it.
+#     40,000, the config's comments record each; the presence term from 37,700). checkpoints/edge_d2n.pt is
+#     the shipped step-40,000 compact (session 17); the config resumes the line from the stage after it.
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
