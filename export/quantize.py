@@ -227,7 +227,7 @@ def _int8_matmuls(model: Path, out: Path, per_channel: bool, static_convs: tuple
             raise SystemExit(f"{model}: no AKTG MatMuls (under {GATE_SCOPES}) to keep in fp32")
         # per-channel weights fill each column's int8 range, so on x86 CPUs without VNNI/AMX (AVX2's u8s8 pair
         # sums are 16-bit) they saturate: measured on an AVX2 EPYC, mean IoU to fp32 0.981 against 0.994
-        # per-tensor, and the maps off by 0.09. 7-bit weights (onnxruntime's reduce_range, which its docs advise
+        # per-tensor, and a test model's maps off by 0.09 (bound 0.05). 7-bit weights (onnxruntime's reduce_range, which its docs advise
         # for per-channel on non-VNNI machines) cannot saturate there, so the file behaves alike on every CPU.
         quantize_dynamic(str(pre), str(out), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
                          per_channel=per_channel, reduce_range=per_channel, nodes_to_exclude=skip)
