@@ -35,7 +35,7 @@ dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
 heldout=${HELDOUT:-} recipes=${RECIPES:-int8 int8gates}
 declare -A recipe_dir=([int8]=. [int8gates]=gates [int8pc]=pc) recipe_flags=([int8]="" [int8gates]=--fp32-gates [int8pc]=--per-channel)
 for r in $recipes; do
-  [ -n "${recipe_dir[$r]:-}" ] || { echo "candidate.sh: unknown recipe '$r' in RECIPES (expected int8, int8gates, int8pc)" >&2; exit 2; }
+  [ -n "${recipe_dir[$r]:-}" ] || { echo "candidate.sh: unknown recipe '$r' in RECIPES (expected some of ${!recipe_dir[*]})" >&2; exit 2; }
 done
 for d in data/dev_night data/synth_night_val data/synth_night_val2 "$synth" $heldout $(for sd in $seeds; do dark $sd; done); do
   [ -d $d ] || { echo "candidate.sh: $d is missing (see models/build_default.sh steps 2-3)" >&2; exit 2; }
@@ -112,8 +112,8 @@ python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge -
 # each recipe in its own folder beside a copy of the fp32 pair (quantize.py writes next to its input)
 files=(MATrack-$name) paths=($out/matrack_edge.onnx)
 for r in $recipes; do
-  d=$out/${recipe_dir[$r]}
-  [ "$d" = $out/. ] || { mkdir -p $d && cp $out/matrack_edge.onnx $out/matrack_edge.ntc.onnx $d/; }
+  d=$out/${recipe_dir[$r]}  # int8: $out itself
+  [ "${recipe_dir[$r]}" = . ] || { mkdir -p $d && cp $out/matrack_edge.onnx $out/matrack_edge.ntc.onnx $d/; }
   python export/quantize.py $d/matrack_edge.onnx --int8-dynamic ${recipe_flags[$r]}
   files+=(MATrack-$name-$r) paths+=($d/matrack_edge.int8.onnx)
 done

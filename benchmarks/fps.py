@@ -41,20 +41,20 @@ import onnxruntime as ort
 from matrack_rt import ModelFileError, OnnxModel, Tracker, default_model_path
 from matrack_rt.geometry import crop, crop_info, decode_peak
 from matrack_rt.graph_io import ntc_path_for
+from matrack_rt.session import cpuinfo_field
 
 VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8h": ".int8h", "int8s": ".int8s", "fp16": ".fp16"}
 
 
+# the CPU features int8 and bf16 speed (and int8 numerics) depend on: without VNNI/AMX dynamic int8 gained only
+# 1.03-1.08x over fp32 on an AVX2 EPYC (session 19), where the AMX Xeon ran it at NanoTrack's speed
+ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8", "amx_bf16")
+
+
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    flags = set((cpuinfo_field("flags") or "").split())
+    return {"cpu": cpuinfo_field("model name") or platform.processor(), "cores": os.cpu_count(),
+            "isa": [f for f in ISA_FLAGS if f in flags], "python": platform.python_version(),
             "onnxruntime": ort.__version__, "opencv": cv2.__version__, "numpy": np.__version__,
             "available_providers": ort.get_available_providers(), "platform": platform.platform()}
 
@@ -541,7 +541,8 @@ def main(argv: list[str] | None = None) -> int:
         runs.update(variants_of(args.baseline_model, "base:"))
     report = {"machine": machine(), "model": str(model), "source": source, "frames": args.frames,
               "warmup": args.warmup, "results": [], "torch": [], "peer": None, "configs": [], "ratios": {}}
-    print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | onnxruntime {ort.__version__}")
+    print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | "
+          f"{' '.join(report['machine']['isa']) or 'no listed ISA flags'} | onnxruntime {ort.__version__}")
     print(f"model {model} | {source} | {args.frames} frames after {args.warmup} warm-up")
     hdr = f"{'variant':<10}{'provider':<21}{'thr':>4}{'FPS':>8}{'p50':>7}{'p90':>7}{'p99':>7}{'graph1':>8}{'ntc':>6}{'crop':>6}{'decode':>7}{'other':>6}{'outside':>8}"
     # Build every row first (sessions stay open), then time them taking turns: see ClipRow.

@@ -502,3 +502,16 @@ def test_candidate_script_checks_its_recipes_first(tmp_path, recipes, message):
                          env={"PATH": "/usr/bin:/bin", "RECIPES": recipes}, capture_output=True, text=True)
     assert run.returncode == 2 and message in run.stderr
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize("flags, isa", [
+    ("fpu avx2 fma", ["avx2"]),                                                   # the AVX2 EPYC of session 19
+    ("avx2 avx512f avx512_vnni avx512_bf16 amx_bf16 amx_int8", ["avx2", "avx512f", "avx512_vnni", "avx512_bf16",
+                                                                "amx_int8", "amx_bf16"]),  # the AMX Xeon
+    (None, []),                                                                   # no /proc/cpuinfo
+])
+def test_fps_machine_record_names_the_isa_flags_speed_depends_on(monkeypatch, flags, isa):
+    fps = _fps_module()
+    monkeypatch.setattr(fps, "cpuinfo_field", lambda name: {"flags": flags, "model name": "CPU X"}.get(name))
+    rec = fps.machine()
+    assert rec["isa"] == isa and rec["cpu"] == "CPU X"

@@ -234,3 +234,18 @@ def test_lost_search_metadata(micro_export, extra, expected):
             ModelMetadata.from_props(props, "g1.onnx")
     else:
         assert ModelMetadata.from_props(props, "g1.onnx").lost_search == expected
+
+
+@pytest.mark.parametrize("text, name, expected", [
+    ("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n\nprocessor\t: 1\nmodel name\t: other\n",
+     "model name", "AMD EPYC"),                                     # the first CPU's line
+    ("processor\t: 0\nflags\t\t: fpu avx2\n", "flags", "fpu avx2"),
+    ("processor\t: 0\nFeatures\t: fp asimd\n", "flags", None),    # ARM names its flags otherwise
+])
+def test_cpuinfo_field_reads_the_first_cpus_line(tmp_path, text, name, expected):
+    from matrack_rt.session import cpuinfo_field
+
+    path = tmp_path / "cpuinfo"
+    path.write_text(text)
+    assert cpuinfo_field(name, path) == expected
+    assert cpuinfo_field(name, tmp_path / "missing") is None

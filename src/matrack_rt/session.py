@@ -202,6 +202,20 @@ def default_providers() -> list[str]:
     return provs + ["CPUExecutionProvider"]
 
 
+def cpuinfo_field(name: str, cpuinfo: str | os.PathLike = "/proc/cpuinfo") -> str | None:
+    """The first CPU's ``name`` line of /proc/cpuinfo (``"flags"``, ``"model name"``), or None where it cannot be
+    read (other systems, other architectures' field names)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == name:
+            return value.strip()
+    return None
+
+
 def usable_physical_cores(sysfs: str | os.PathLike = "/sys/devices/system/cpu") -> int:
     """Physical cores this process may run on (Linux: its CPU affinity mask, hyperthreads of one core
     counted once, from sysfs topology); 0 where that cannot be read (other systems), meaning "let

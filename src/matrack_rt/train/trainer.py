@@ -26,6 +26,7 @@ from ..config import MATrackConfig, get_config
 from ..errors import ConfigError
 from ..model import MATrack, load_pretrained_vit, read_checkpoint, save_checkpoint
 from ..model.matrack import ConfidenceView, PredictView
+from ..session import cpuinfo_field
 from .data import JitterConfig, PairDataset, ShardedSampler
 from .prune import prune_head, prune_mlp, pruned_config
 from .losses import (
@@ -277,15 +278,8 @@ NATIVE_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 
 def cpu_flags(cpuinfo: str | Path = "/proc/cpuinfo") -> frozenset[str] | None:
     """The first CPU's feature flags, or None where they cannot be read (not Linux)."""
-    try:
-        text = Path(cpuinfo).read_text()
-    except OSError:
-        return None
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "flags":
-            return frozenset(value.split())
-    return None
+    flags = cpuinfo_field("flags", cpuinfo)
+    return None if flags is None else frozenset(flags.split())
 
 
 def use_bf16(requested: bool, device_type: str, flags: frozenset[str] | None) -> bool:
