@@ -24,6 +24,8 @@
 # (every MatMul dynamic, one weight scale per output column; session 19). HELDOUT (default: none) names a
 # further synthetic set, e.g. data/synth_night_eval, tracked into RESULTS/heldout by every file and read by
 # ship_check.py for the int8 drift alone (session 18 judged that drift by hand); the baselines need it too.
+# Last, benchmarks/vanish_probe.py runs the shipped-model test's vanish scene (tests/test_packaging.py) and 40
+# more on every file and the shipped one, for ship_check.py's rule (v) (session 20).
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
@@ -136,5 +138,10 @@ if [[ ",$drift_sets," == *,dev_r20,* ]]; then  # the candidate's own files only:
   matrack-rt report "$RES/dev" --dataset otb --root $dev --restarts 20 --trackers "${files[@]}" --against ${files[0]} \
     --json "$RES/report_${name}_dev_r20.json" | tee -a "$RES/table_$name.txt"
 fi
+# rule (v), session 20: the shipped-model test's vanish scene and 40 more, every file and the shipped int8 file
+# (models/matrack_edge.int8.onnx, the file the SHIPPED rows were tracked with)
+names=$(IFS=,; echo "${files[*]},$shipped")
+python benchmarks/vanish_probe.py "${paths[@]}" models/matrack_edge.int8.onnx --scenes 40 --names "$names" \
+  --json "$RES/vanish_$name.json" | tee -a "$RES/table_$name.txt" || true  # a failed scene is read by ship_check
 python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "$drift_sets" \
-  --json "$RES/ship_check_$name.json"
+  --vanish "$RES/vanish_$name.json" --json "$RES/ship_check_$name.json"

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Apply the session-10 ship rules (benchmarks/results/eval/ship_rule_session10.txt, rules 2-3 (i)-(iv)) to
 the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json``, each made with
-``--against`` the shipped int8 file). Speed (rule (v)) is a separate fps.py run.
+``--against`` the shipped int8 file). Speed is a separate fps.py run.
 
     python benchmarks/ship_check.py results/candidates --name d3n10 [--shipped NAME] [--drift-sets dev,synth]
                                     [--json out.json]
@@ -17,6 +17,11 @@ A drift-only set (``dev_r20``, ``heldout``) is read for the drift and nothing el
 candidate's own files (``report --restarts 20 --against MATrack-<name>``), so the shipped file and NanoTrack need
 no runs on it; ``heldout`` is candidate.sh's HELDOUT set (session 19: the issue's held-out synthetic set, where
 session 18's int8 files drifted beyond the bound and the rule was read by hand).
+
+``--vanish`` (benchmarks/vanish_probe.py's JSON, rows named as the result folders) adds rule (v), session 20's:
+the chosen recipe's file passes the shipped-model test's vanish scene (tests/test_packaging.py: the CI would
+fail with it shipped, as session 19's stage did) and passes on no fewer of the probe's other scenes than the
+shipped file.
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
 MatMuls in fp32, ``-int8pc`` with per-channel weight scales, or ``-int8head``) it judged.
@@ -50,8 +55,20 @@ def pick_recipe(reports: dict, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) ->
     return within[0] if within else min(worst, key=worst.get)
 
 
+def says_lost(vanish: dict[str, dict], cand: str, shipped: str) -> dict:
+    """Rule (v) on vanish_probe.py rows by name: the candidate passes the test's scene and no fewer other
+    scenes than the shipped file."""
+    missing = [n for n in (cand, shipped) if n not in vanish]
+    if missing:
+        raise ValueError(f"vanish probe rows {missing} missing: expected rows named {cand} and {shipped}")
+    c, s = vanish[cand], vanish[shipped]
+    return {"test_scene_passed": c["test_scene_passed"], "passed": c["more_scenes"]["passed"],
+            "shipped_passed": s["more_scenes"]["passed"], "scenes": c["more_scenes"]["trials"],
+            "holds": bool(c["test_scene_passed"] and c["more_scenes"]["passed"] >= s["more_scenes"]["passed"])}
+
+
 def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED,
-          drift_sets: tuple[str, ...] = DRIFT_SETS) -> dict:
+          drift_sets: tuple[str, ...] = DRIFT_SETS, vanish: dict[str, dict] | None = None) -> dict:
     """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets and synth; the
     drift is read on ``drift_sets``. Returns each rule's figures and verdict. Rule (i) reads the darkened
     floor on the mean over ``dark_sets``, as the rules since session 11 write it (session 10's one darkened
@@ -77,7 +94,10 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     rules = {"i_floors": all(floors.values()), "ii_no_set_worse_beyond_noise": all(beyond_noise.values()),
              "iii_together_no_worse": together >= TOGETHER_FLOOR,
              "iv_drift_within_bound": all(abs(v) <= DRIFT_BOUND for v in d.values())}
-    return {"recipe": cand, "auc": auc, "peer_auc": peer, "dark_mean": dark_mean, "peer_dark_mean": peer_dark_mean,
+    lost = says_lost(vanish, cand, shipped) if vanish is not None else None
+    if lost is not None:
+        rules["v_says_lost"] = lost["holds"]
+    return {"recipe": cand, "vanish": lost, "auc": auc, "peer_auc": peer, "dark_mean": dark_mean, "peer_dark_mean": peer_dark_mean,
             "floors": floors, "paired": paired, "beyond_noise": beyond_noise, "together": together,
             "drift": d, "rules": rules, "ships_on_accuracy": all(rules.values())}
 
@@ -89,9 +109,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shipped", default=SHIPPED, help="the shipped int8 file's result name")
     ap.add_argument("--drift-sets", default=",".join(DRIFT_SETS),
                     help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dev_r20, heldout, dark_sN, synth)")
+    ap.add_argument("--vanish", help="benchmarks/vanish_probe.py --json output with rows named as the results")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     res = Path(args.results)
+    vanish = None
+    if args.vanish:
+        try:
+            vanish = {r["name"]: r for r in json.loads(Path(args.vanish).read_text())["rows"]}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            ap.error(f"--vanish {args.vanish}: expected vanish_probe.py --json output with --names ({exc})")
     files = sorted(res.glob(f"report_{args.name}_*.json"))
     reports = {f.stem.removeprefix(f"report_{args.name}_"): json.loads(f.read_text()) for f in files}
     dark_sets = sorted(s for s in reports if s.startswith("dark_s"))
@@ -100,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"{res}: missing report_{args.name}_<set>.json for {sorted(missing) or 'the darkened sets'}")
     try:
         out = judge(reports, f"MATrack-{args.name}", dark_sets, args.shipped,
-                    tuple(s for s in args.drift_sets.split(",") if s))
+                    tuple(s for s in args.drift_sets.split(",") if s), vanish)
     except (KeyError, ValueError) as exc:
         ap.error(f"{res}: {exc}")
     print(f"recipe {out['recipe']}  (drift " + ", ".join(f"{s} {100 * v:+.1f}" for s, v in out["drift"].items()) + ")")
@@ -109,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{100 * p['mean']:+5.1f} ± {100 * p['sem']:.1f}  {'ok' if out['beyond_noise'][s] else 'WORSE'}")
     print(f"dark mean {100 * out['dark_mean']:.1f} (NanoTrack {100 * out['peer_dark_mean']:.1f}); "
           f"together {100 * out['together']:+.2f}")
+    if out["vanish"]:
+        v = out["vanish"]
+        print(f"vanish: test scene {'passed' if v['test_scene_passed'] else 'FAILED'}; {v['passed']}/{v['scenes']} "
+              f"more scenes passed (shipped {v['shipped_passed']})")
     for rule, ok in out["rules"].items():
         print(f"{rule}: {'holds' if ok else 'FAILS'}")
     print(f"ships on accuracy: {out['ships_on_accuracy']}")

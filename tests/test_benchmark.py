@@ -515,3 +515,39 @@ def test_fps_machine_record_names_the_isa_flags_speed_depends_on(monkeypatch, fl
     monkeypatch.setattr(fps, "cpuinfo_field", lambda name: {"flags": flags, "model name": "CPU X"}.get(name))
     rec = fps.machine()
     assert rec["isa"] == isa and rec["cpu"] == "CPU X"
+
+
+def _vanish_row(test_scene, passed, scenes=40):
+    return {"test_scene_passed": test_scene, "more_scenes": {"passed": passed, "trials": scenes}}
+
+
+@pytest.mark.parametrize("cand, holds", [
+    (_vanish_row(True, 26), True),    # as many scenes as the shipped file
+    (_vanish_row(True, 30), True),
+    (_vanish_row(True, 25), False),   # one scene fewer
+    (_vanish_row(False, 35), False),  # the CI's scene fails: session 19's stage
+])
+def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
+    judge = _load_script("ship_check").judge
+    vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 26)}
+    out = judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+                vanish=vanish)
+    assert out["rules"]["v_says_lost"] is holds and out["ships_on_accuracy"] is holds
+    assert "v_says_lost" not in judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c",
+                                      ["dark_s0", "dark_s1", "dark_s2"])["rules"]  # no probe: rules (i)-(iv)
+    with pytest.raises(ValueError, match=r"rows \['MATrack-c-int8'\] missing"):
+        judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+              vanish={"MATrack-edge-d3b-int8": _vanish_row(True, 26)})
+
+
+def test_vanish_probe_writes_named_rows_and_exits_on_the_test_scene(micro_export, tmp_path):
+    _, g1 = micro_export
+    script = _load_script("vanish_probe")
+    out = tmp_path / "vanish.json"
+    rc = script.main([str(g1), "--scenes", "1", "--names", "MATrack-m", "--json", str(out)])
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["name"] == "MATrack-m" and len(row["trials"]) == 2 and row["more_scenes"]["trials"] == 1
+    assert rc == (0 if row["test_scene_passed"] else 1)
+    assert row["trials"][0]["seed"] == script.TEST_SCENE
+    with pytest.raises(SystemExit):
+        script.main([str(g1), "--names", "a,b"])  # two names for one model

@@ -50,27 +50,8 @@ def test_wheel_carries_the_default_model(tmp_path):
 
 def test_shipped_model_reports_a_lost_target_and_holds_the_box():
     """The target vanishes (leaves the view / is fully covered): ``ok`` turns False within a few
-    frames and the box stays put instead of jumping to clutter."""
-    from matrack_rt.synth import Scene, SceneConfig
+    frames and the box stays put instead of jumping to clutter (``matrack_rt.eval.vanish``)."""
+    from matrack_rt.eval.vanish import vanish_trial
 
-    scene = Scene(EVAL_SEED_BASE + 77, SceneConfig(backgrounds="procedural", max_distractors=0, max_occluders=0,
-                                                   leave_probability=0.0), "eval")
-    scene.target.pos = scene.cam.copy()
-    frame, box, _ = scene.render()
-    t = Tracker()
-    t.init(frame, box)
-    for _ in range(10):
-        scene.step()
-        r = t.track(scene.render()[0])
-    held = r.box
-    scene.target.pos = scene.cam + 10_000  # gone from the canvas
-    results = [t.track(scene.render()[0]) for _ in range(12)]
-    first_lost = next((i for i, x in enumerate(results) if not x.ok), None)
-    assert first_lost is not None and first_lost < 5, [round(x.score, 3) for x in results]
-    lost = results[first_lost:]
-    assert sum(not x.ok for x in lost) >= 0.8 * len(lost)
-    cx, cy = held[0] + held[2] / 2, held[1] + held[3] / 2
-    for x in lost:
-        if not x.ok:
-            assert abs(x.box[0] + x.box[2] / 2 - cx) < 3 * max(held[2], 8)
-            assert abs(x.box[1] + x.box[3] / 2 - cy) < 3 * max(held[3], 8)
+    trial = vanish_trial(Tracker(), EVAL_SEED_BASE + 77)
+    assert trial.passed, trial

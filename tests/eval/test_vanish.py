@@ -1,0 +1,60 @@
+from types import SimpleNamespace
+
+import pytest
+
+from matrack_rt.eval.vanish import VanishTrial, summarize, vanish_trial
+from matrack_rt.synth import EVAL_SEED_BASE
+
+
+class ReplayTracker:
+    """Answers ok on the settle frames, then replays (ok, centre shift in target sides) per frame."""
+
+    def __init__(self, gone, settle=10):
+        self.script = [(True, 0.0)] * settle + list(gone)
+        self.box = None
+
+    def init(self, frame, box):
+        assert frame.ndim == 3 and frame.dtype.name == "uint8"
+        self.box = tuple(float(v) for v in box)
+        self.calls = 0
+
+    def track(self, frame):
+        ok, shift = self.script[min(self.calls, len(self.script) - 1)]
+        self.calls += 1
+        x, y, w, h = self.box
+        return SimpleNamespace(ok=ok, score=0.9 if ok else 0.02, box=(x + shift * max(w, 8), y, w, h))
+
+
+LOST, OK = (False, 0.0), (True, 0.0)
+CASES = [  # gone-frame script, first_lost, passed
+    ([LOST] * 12, 0, True),
+    ([OK] * 4 + [LOST] * 8, 4, True),
+    ([OK] * 5 + [LOST] * 7, 5, False),  # too late
+    ([OK] * 12, None, False),  # never says lost
+    ([LOST, OK] * 6, 0, False),  # flickers: half the frames from then on are ok
+    ([LOST] * 11 + [OK], 0, True),  # 11 of 12 lost is above the share
+    ([LOST] * 6 + [(False, 4.0)] * 6, 0, False),  # a lost frame's box jumped 4 sides away
+    ([(False, 2.0)] * 12, 0, True),  # 2 sides away is still held
+]
+
+
+@pytest.mark.parametrize("gone, first_lost, passed", CASES)
+def test_vanish_trial_reads_when_ok_turns_false_and_where_the_box_stays(gone, first_lost, passed):
+    trial = vanish_trial(ReplayTracker(gone), EVAL_SEED_BASE + 77)
+    assert (trial.first_lost, trial.passed) == (first_lost, passed)
+    assert len(trial.scores) == 12
+
+
+def test_vanish_summary_counts_passes_and_never_lost():
+    trials = [VanishTrial(1, (), 0, 1.0, True), VanishTrial(2, (), 3, 1.0, True), VanishTrial(3, (), None, 0.0, True),
+              VanishTrial(4, (), 7, 1.0, True)]
+    s = summarize(trials)
+    assert (s["trials"], s["passed"], s["never_lost"], s["median_first_lost"]) == (4, 2, 1, 3.0)
+    assert s["pass_rate"] == 0.5
+
+
+def test_vanish_trial_refuses_a_training_seed():
+    from matrack_rt.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="not a eval seed"):
+        vanish_trial(ReplayTracker([LOST] * 12), 5)
