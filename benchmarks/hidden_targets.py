@@ -22,13 +22,7 @@ import numpy as np
 
 from matrack_rt import Tracker
 from matrack_rt.eval.datasets import load_dataset
-from matrack_rt.eval.metrics import center_distances, hidden_spans
-
-
-def on_target(box, truth: np.ndarray) -> bool:
-    """The box centre within the target's side (at least 5 px) of the true centre."""
-    dist = center_distances(np.array([box], float), truth[None])[0]
-    return bool(0 <= dist < max(np.sqrt(truth[2] * truth[3]), 5.0))
+from matrack_rt.eval.metrics import hidden_spans, on_target
 
 
 def diagnose(model: str, root: str) -> dict:

@@ -20,8 +20,8 @@ session 18's int8 files drifted beyond the bound and the rule was read by hand).
 
 ``--vanish`` (benchmarks/vanish_probe.py's JSON, rows named as the result folders) adds rule (v), session 20's:
 the chosen recipe's file passes the shipped-model test's vanish scene (tests/test_packaging.py: the CI would
-fail with it shipped, as session 19's stage did) and passes on no fewer of the probe's other scenes than the
-shipped file.
+fail with it shipped, as session 19's stage did) and, over the probe's other scenes whose target it was
+following when the target left, passes at a rate no lower than the shipped file's.
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
 MatMuls in fp32, ``-int8pc`` with per-channel weight scales, or ``-int8head``) it judged.
@@ -56,15 +56,15 @@ def pick_recipe(reports: dict, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) ->
 
 
 def says_lost(vanish: dict[str, dict], cand: str, shipped: str) -> dict:
-    """Rule (v) on vanish_probe.py rows by name: the candidate passes the test's scene and no fewer other
-    scenes than the shipped file."""
+    """Rule (v) on vanish_probe.py rows by name: the candidate passes the test's scene, and on the other
+    scenes whose target it followed until it left, passes at a rate no lower than the shipped file's."""
     missing = [n for n in (cand, shipped) if n not in vanish]
     if missing:
         raise ValueError(f"vanish probe rows {missing} missing: expected rows named {cand} and {shipped}")
-    c, s = vanish[cand], vanish[shipped]
-    return {"test_scene_passed": c["test_scene_passed"], "passed": c["more_scenes"]["passed"],
-            "shipped_passed": s["more_scenes"]["passed"], "scenes": c["more_scenes"]["trials"],
-            "holds": bool(c["test_scene_passed"] and c["more_scenes"]["passed"] >= s["more_scenes"]["passed"])}
+    c, s = vanish[cand]["more_scenes"], vanish[shipped]["more_scenes"]
+    return {"test_scene_passed": vanish[cand]["test_scene_passed"], "passed": c["passed"], "followed": c["followed"],
+            "pass_rate": c["pass_rate"], "shipped_pass_rate": s["pass_rate"],
+            "holds": bool(vanish[cand]["test_scene_passed"] and c["pass_rate"] >= s["pass_rate"])}
 
 
 def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED,
@@ -138,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
           f"together {100 * out['together']:+.2f}")
     if out["vanish"]:
         v = out["vanish"]
-        print(f"vanish: test scene {'passed' if v['test_scene_passed'] else 'FAILED'}; {v['passed']}/{v['scenes']} "
-              f"more scenes passed (shipped {v['shipped_passed']})")
+        print(f"vanish: test scene {'passed' if v['test_scene_passed'] else 'FAILED'}; {v['passed']} of {v['followed']} "
+              f"followed targets passed ({100 * v['pass_rate']:.0f}%; shipped {100 * v['shipped_pass_rate']:.0f}%)")
     for rule, ok in out["rules"].items():
         print(f"{rule}: {'holds' if ok else 'FAILS'}")
     print(f"ships on accuracy: {out['ships_on_accuracy']}")

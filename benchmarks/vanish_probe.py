@@ -7,7 +7,8 @@ on that test's scene and on more scenes, per model file, before a candidate ship
         --scenes 40 --names MATrack-X-int8gates,MATrack-edge-int8 --json out.json
 
 The extra scenes use evaluation seeds EVAL_SEED_BASE + 4000 on (no evaluation or validation set uses them);
-the test's scene is EVAL_SEED_BASE + 77. Exit status 1 when a model fails the test's scene, as the test
+the test's scene is EVAL_SEED_BASE + 77. A scene counts only where the tracker was on its target the frame
+before it left (a tiny target lost earlier says nothing about vanishing). Exit status 1 when a model fails the test's scene, as the test
 would fail with that model shipped.
 """
 
@@ -54,8 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         t, m = r["trials"][0], r["more_scenes"]
         print(f"{r['name']}: test scene {'passed' if r['test_scene_passed'] else 'FAILED'} "
-              f"(first scores {list(t['scores'][:6])}); {m['passed']}/{m['trials']} more scenes passed, "
-              f"never lost on {m['never_lost']}, median first lost frame {m['median_first_lost']}")
+              f"(first scores {list(t['scores'][:6])}); of {m['trials']} more scenes it followed the target in "
+              f"{m['followed']} until it left, passed {m['passed']} ({100 * m['pass_rate']:.0f}%), never said lost "
+              f"in {m['never_lost']}, median first lost frame {m['median_first_lost']}")
     if args.json:
         Path(args.json).write_text(json.dumps({"scenes": args.scenes, "rows": rows}, indent=2))
     return 0 if all(r["test_scene_passed"] for r in rows) else 1

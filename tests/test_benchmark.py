@@ -517,19 +517,21 @@ def test_fps_machine_record_names_the_isa_flags_speed_depends_on(monkeypatch, fl
     assert rec["isa"] == isa and rec["cpu"] == "CPU X"
 
 
-def _vanish_row(test_scene, passed, scenes=40):
-    return {"test_scene_passed": test_scene, "more_scenes": {"passed": passed, "trials": scenes}}
+def _vanish_row(test_scene, passed, followed=30):
+    return {"test_scene_passed": test_scene,
+            "more_scenes": {"passed": passed, "followed": followed, "pass_rate": passed / followed, "trials": 40}}
 
 
 @pytest.mark.parametrize("cand, holds", [
-    (_vanish_row(True, 26), True),    # as many scenes as the shipped file
-    (_vanish_row(True, 30), True),
-    (_vanish_row(True, 25), False),   # one scene fewer
-    (_vanish_row(False, 35), False),  # the CI's scene fails: session 19's stage
+    (_vanish_row(True, 24), True),              # the shipped file's rate (24 of 30)
+    (_vanish_row(True, 28, followed=34), True),  # more scenes followed, a higher rate
+    (_vanish_row(True, 23), False),             # one scene fewer
+    (_vanish_row(True, 25, followed=32), False),  # more passes but a lower rate (78% < 80%)
+    (_vanish_row(False, 30), False),            # the CI's scene fails: session 19's stage
 ])
 def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
     judge = _load_script("ship_check").judge
-    vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 26)}
+    vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 24)}
     out = judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
                 vanish=vanish)
     assert out["rules"]["v_says_lost"] is holds and out["ships_on_accuracy"] is holds
@@ -537,7 +539,7 @@ def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
                                       ["dark_s0", "dark_s1", "dark_s2"])["rules"]  # no probe: rules (i)-(iv)
     with pytest.raises(ValueError, match=r"rows \['MATrack-c-int8'\] missing"):
         judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
-              vanish={"MATrack-edge-d3b-int8": _vanish_row(True, 26)})
+              vanish={"MATrack-edge-d3b-int8": _vanish_row(True, 24)})
 
 
 def test_vanish_probe_writes_named_rows_and_exits_on_the_test_scene(micro_export, tmp_path):

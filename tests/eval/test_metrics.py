@@ -6,7 +6,7 @@ from matrack_rt.eval.metrics import (
     NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS, center_distances,
     dataset_scores, hidden_spans, ope_scores, overlap_ratio, paired_auc_difference, reacquisition, scores_by_size,
     scores_by_visibility, size_bin_label, success_curve,
-    target_size_px,
+    on_target, target_size_px,
 )
 
 
@@ -236,3 +236,16 @@ def test_scores_by_visibility_splits_sequences_and_pools_spans():
     assert out["hidden"] == pytest.approx({"sequences": 2, "auc": 0.3, "spans": 3, "reacquired_fraction": 2 / 3,
                                            "median_frames_to_reacquire": 7.0})
     assert set(scores_by_visibility(per[:1])) == {"always_visible"}
+
+
+@pytest.mark.parametrize("box, truth, expected", [
+    ((10, 10, 20, 20), (10, 10, 20, 20), True),    # the same box
+    ((29, 10, 20, 20), (10, 10, 20, 20), True),    # centre 19 px off, side 20
+    ((31, 10, 20, 20), (10, 10, 20, 20), False),   # 21 px off
+    ((10, 10, 80, 80), (40, 40, 20, 20), True),    # loose box, same centre
+    ((13, 10, 2, 2), (10, 10, 2, 2), True),        # a 2 px target: the 5 px floor
+    ((16, 10, 2, 2), (10, 10, 2, 2), False),
+    ((10, 10, 4, 4), (0, 0, 0, 0), False),         # no truth box (pysot's zero box)
+])
+def test_on_target_reads_the_centre_against_the_targets_side(box, truth, expected):
+    assert on_target(box, np.array(truth, float)) is expected

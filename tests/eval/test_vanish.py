@@ -45,12 +45,37 @@ def test_vanish_trial_reads_when_ok_turns_false_and_where_the_box_stays(gone, fi
     assert len(trial.scores) == 12
 
 
-def test_vanish_summary_counts_passes_and_never_lost():
+def test_vanish_summary_counts_passes_and_never_lost_over_followed_targets():
     trials = [VanishTrial(1, (), 0, 1.0, True), VanishTrial(2, (), 3, 1.0, True), VanishTrial(3, (), None, 0.0, True),
-              VanishTrial(4, (), 7, 1.0, True)]
+              VanishTrial(4, (), 7, 1.0, True), VanishTrial(5, (), None, 0.0, True, followed=False),
+              VanishTrial(6, (), 0, 1.0, True, followed=False)]
     s = summarize(trials)
-    assert (s["trials"], s["passed"], s["never_lost"], s["median_first_lost"]) == (4, 2, 1, 3.0)
+    assert (s["trials"], s["followed"], s["passed"], s["never_lost"], s["median_first_lost"]) == (6, 4, 2, 1, 3.0)
     assert s["pass_rate"] == 0.5
+
+
+@pytest.mark.parametrize("drift, followed", [(0.0, True), (0.5, True), (3.0, False)])  # in target sides
+def test_vanish_trial_says_whether_the_tracker_was_on_the_target_when_it_left(drift, followed, monkeypatch):
+    import matrack_rt.eval.vanish as vanish
+
+    truths, render = [], vanish.Scene.render
+
+    def recording_render(self, *args, **kwargs):
+        out = render(self, *args, **kwargs)
+        truths.append(tuple(out[1]))
+        return out
+
+    monkeypatch.setattr(vanish.Scene, "render", recording_render)
+
+    class Drifting(ReplayTracker):  # on the settle frames: the scene's target, off by ``drift`` sides
+        def track(self, frame):
+            r = super().track(frame)
+            if self.calls <= 10:
+                x, y, w, h = truths[-1]
+                r.box = (x + drift * max(w, h), y, w, h)
+            return r
+
+    assert vanish_trial(Drifting([LOST] * 12), EVAL_SEED_BASE + 77).followed is followed
 
 
 def test_vanish_trial_refuses_a_training_seed():

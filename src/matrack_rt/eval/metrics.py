@@ -76,6 +76,13 @@ def center_distances(pred: np.ndarray, gt: np.ndarray, normalized: bool = False)
     return np.where(valid, dist, -1.0)
 
 
+def on_target(box, truth) -> bool:
+    """The box centre within the target's side (the square root of its area, at least 5 px) of the true
+    centre: the tracker is on the target, however loose its box (a tiny target's IoU is too brittle)."""
+    dist = center_distances(np.array([box], float), np.array([truth], float))[0]
+    return bool(0 <= dist < max(np.sqrt(truth[2] * truth[3]), 5.0))
+
+
 def precision_curve(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return _distance_curve(center_distances(pred, gt), PRECISION_THRESHOLDS)
 

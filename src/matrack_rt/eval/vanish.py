@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..synth import Scene, SceneConfig, Split
+from .metrics import on_target
 
 WITHIN_FRAMES = 5  # ok must turn False before this many frames after the target left
 LOST_SHARE = 0.8  # and stay False on this share of the frames from then on
@@ -28,6 +29,7 @@ class VanishTrial:
     first_lost: int | None  # index of the first frame reported not ok
     lost_share: float  # share of not-ok frames from first_lost on (0 when never lost)
     box_held: bool  # every not-ok frame's box near the last box before the target left
+    followed: bool = True  # the tracker was on the target (metrics.on_target) on the frame before it left
 
     @property
     def passed(self) -> bool:
@@ -53,20 +55,25 @@ def vanish_trial(tracker, seed: int, split: Split = "eval", settle_frames: int =
     held = tuple(float(v) for v in box)
     for _ in range(settle_frames):
         scene.step()
-        held = tracker.track(scene.render()[0]).box
+        frame, box, _ = scene.render()
+        held = tracker.track(frame).box
+    # a tracker already off a tiny target before it left says nothing about vanishing
+    followed = not np.isnan(box).any() and on_target(held, box)
     scene.target.pos = scene.cam + 10_000  # off the canvas: no pixel of it is drawn
     results = [tracker.track(scene.render()[0]) for _ in range(gone_frames)]
     first_lost = next((i for i, r in enumerate(results) if not r.ok), None)
     after = results[first_lost:] if first_lost is not None else []
     lost = [r for r in after if not r.ok]
     return VanishTrial(seed, tuple(round(float(r.score), 4) for r in results), first_lost,
-                       len(lost) / len(after) if after else 0.0, all(_near(r.box, held) for r in lost))
+                       len(lost) / len(after) if after else 0.0, all(_near(r.box, held) for r in lost), followed)
 
 
 def summarize(trials: list[VanishTrial]) -> dict:
-    """Pass rate, and the median frames until ``ok`` turned False (over trials where it did)."""
-    firsts = [t.first_lost for t in trials if t.first_lost is not None]
-    return {"trials": len(trials), "passed": sum(t.passed for t in trials),
-            "pass_rate": sum(t.passed for t in trials) / max(len(trials), 1),
-            "never_lost": sum(t.first_lost is None for t in trials),
+    """Over the trials whose target the tracker was following when it left: how many passed, how many
+    never said lost, and the median frames until ``ok`` turned False (where it did)."""
+    kept = [t for t in trials if t.followed]
+    firsts = [t.first_lost for t in kept if t.first_lost is not None]
+    return {"trials": len(trials), "followed": len(kept), "passed": sum(t.passed for t in kept),
+            "pass_rate": sum(t.passed for t in kept) / max(len(kept), 1),
+            "never_lost": sum(t.first_lost is None for t in kept),
             "median_first_lost": float(np.median(firsts)) if firsts else None}
