@@ -97,8 +97,8 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     lost = says_lost(vanish, cand, shipped) if vanish is not None else None
     if lost is not None:
         rules["v_says_lost"] = lost["holds"]
-    return {"recipe": cand, "vanish": lost, "auc": auc, "peer_auc": peer, "dark_mean": dark_mean, "peer_dark_mean": peer_dark_mean,
-            "floors": floors, "paired": paired, "beyond_noise": beyond_noise, "together": together,
+    return {"recipe": cand, "vanish": lost, "auc": auc, "peer_auc": peer, "dark_mean": dark_mean,
+            "peer_dark_mean": peer_dark_mean, "floors": floors, "paired": paired, "beyond_noise": beyond_noise, "together": together,
             "drift": d, "rules": rules, "ships_on_accuracy": all(rules.values())}
 
 

@@ -8,8 +8,8 @@ on that test's scene and on more scenes, per model file, before a candidate ship
 
 The extra scenes use evaluation seeds EVAL_SEED_BASE + 4000 on (no evaluation or validation set uses them);
 the test's scene is EVAL_SEED_BASE + 77. A scene counts only where the tracker was on its target the frame
-before it left (a tiny target lost earlier says nothing about vanishing). Exit status 1 when a model fails the test's scene, as the test
-would fail with that model shipped.
+before it left (a tiny target lost earlier says nothing about vanishing). Exit status 1 when a model fails
+the test's scene, as the test would fail with that model shipped.
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ PROBE_SEED_BASE = EVAL_SEED_BASE + 4000
 def probe(model: str, scenes: int, name: str | None = None) -> dict:
     seeds = [TEST_SCENE] + [PROBE_SEED_BASE + i for i in range(scenes)]
     trials = [vanish_trial(Tracker(model, intra_op_threads=1), s) for s in seeds]
-    return {"name": name or model, "model": model, "test_scene_passed": trials[0].passed, "more_scenes": summarize(trials[1:]),
-            "trials": [asdict(t) | {"passed": t.passed} for t in trials]}
+    return {"name": name or model, "model": model, "test_scene_passed": trials[0].passed,
+            "more_scenes": summarize(trials[1:]), "trials": [asdict(t) | {"passed": t.passed} for t in trials]}
 
 
 def main(argv: list[str] | None = None) -> int:
