@@ -1,6 +1,6 @@
 #!/usr/bin/env python
-"""Apply the session-10 ship rules (benchmarks/results/eval/ship_rule_session10.txt, rules 2-3 (i)-(iv)) to
-the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json``, each made with
+"""Apply the ship rules (benchmarks/results/eval/ship_rule_session10.txt, rules 2-3 (i)-(iv); (v) from session
+20, below) to the per-set reports that ``benchmarks/candidate.sh`` writes (``report_<set>.json``, each made with
 ``--against`` the shipped int8 file). Speed is a separate fps.py run.
 
     python benchmarks/ship_check.py results/candidates --name d3n10 [--shipped NAME] [--drift-sets dev,synth]

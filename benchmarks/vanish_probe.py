@@ -21,10 +21,10 @@ from dataclasses import asdict
 from pathlib import Path
 
 from matrack_rt import Tracker
+from matrack_rt.eval.vanish import TEST_SCENE_SEED as TEST_SCENE
 from matrack_rt.eval.vanish import summarize, vanish_trial
 from matrack_rt.synth import EVAL_SEED_BASE
 
-TEST_SCENE = EVAL_SEED_BASE + 77  # tests/test_packaging.py
 PROBE_SEED_BASE = EVAL_SEED_BASE + 4000
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from matrack_rt import Tracker, default_model_path
 from matrack_rt.eval.metrics import ope_scores
+from matrack_rt.eval.vanish import TEST_SCENE_SEED, vanish_trial
 from matrack_rt.synth import EVAL_SEED_BASE, SceneConfig, make_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +52,5 @@ def test_wheel_carries_the_default_model(tmp_path):
 def test_shipped_model_reports_a_lost_target_and_holds_the_box():
     """The target vanishes (leaves the view / is fully covered): ``ok`` turns False within a few
     frames and the box stays put instead of jumping to clutter (``matrack_rt.eval.vanish``)."""
-    from matrack_rt.eval.vanish import vanish_trial
-
-    trial = vanish_trial(Tracker(), EVAL_SEED_BASE + 77)
+    trial = vanish_trial(Tracker(), TEST_SCENE_SEED)
     assert trial.passed, trial

@@ -2,8 +2,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from matrack_rt.eval.vanish import VanishTrial, summarize, vanish_trial
-from matrack_rt.synth import EVAL_SEED_BASE
+from matrack_rt.eval.vanish import TEST_SCENE_SEED, VanishTrial, summarize, vanish_trial
 
 
 class ReplayTracker:
@@ -40,7 +39,7 @@ CASES = [  # gone-frame script, first_lost, passed
 
 @pytest.mark.parametrize("gone, first_lost, passed", CASES)
 def test_vanish_trial_reads_when_ok_turns_false_and_where_the_box_stays(gone, first_lost, passed):
-    trial = vanish_trial(ReplayTracker(gone), EVAL_SEED_BASE + 77)
+    trial = vanish_trial(ReplayTracker(gone), TEST_SCENE_SEED)
     assert (trial.first_lost, trial.passed) == (first_lost, passed)
     assert len(trial.scores) == 12
 
@@ -75,7 +74,7 @@ def test_vanish_trial_says_whether_the_tracker_was_on_the_target_when_it_left(dr
                 r.box = (x + drift * max(w, h), y, w, h)
             return r
 
-    assert vanish_trial(Drifting([LOST] * 12), EVAL_SEED_BASE + 77).followed is followed
+    assert vanish_trial(Drifting([LOST] * 12), TEST_SCENE_SEED).followed is followed
 
 
 def test_vanish_trial_refuses_a_training_seed():

@@ -14,8 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..synth import Scene, SceneConfig, Split
+from ..synth import EVAL_SEED_BASE, Scene, SceneConfig, Split
 from .metrics import on_target
+
+TEST_SCENE_SEED = EVAL_SEED_BASE + 77  # the scene tests/test_packaging.py asserts on the shipped model
 
 WITHIN_FRAMES = 5  # ok must turn False before this many frames after the target left
 LOST_SHARE = 0.8  # and stay False on this share of the frames from then on
