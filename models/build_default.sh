@@ -32,9 +32,10 @@ until [ -f runs/edge_d3/final.pt ]; do python -m matrack_rt.train configs/edge_d
 until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_d3n.toml; done
 # 1d. the 2-block narrow model (session 12, shipped from session 12): stage a of 1c (step 22,900) cut to its
 #     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800 -> 33,500 -> 37,000 ->
-#     40,000 -> 43,000 -> 44,000 -> 45,500 -> 46,123 -> 47,500, the config's comments record each; the presence
-#     term from 37,700, wide crops from 41,000, twice the target-absent crops from 45,500). checkpoints/edge_d2n.pt
-#     is the shipped step-47,500 compact (session 20); the config resumes the line from the stage after it.
+#     40,000 -> 43,000 -> 44,000 -> 45,500 -> 46,123 -> 47,500 -> 48,446 -> 49,350, the config's comments record
+#     each; the presence term from 37,700, wide crops from 41,000, twice the target-absent crops from 45,500).
+#     checkpoints/edge_d2n.pt is the shipped step-49,350 compact (session 21); the config resumes the line from the
+#     stage after it (which trains the template-region floor in: not yet judged).
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
@@ -53,7 +54,7 @@ matrack-rt synth data/synth_night_val --sequences 30 --frames 120 --backgrounds 
 matrack-rt synth data/synth_night_val2 --sequences 60 --frames 120 --backgrounds mixed --first-seed 3000
 matrack-rt synth data/synth_night_eval --sequences 30 --frames 120 --backgrounds mixed
 bash benchmarks/candidate.sh baselines
-# session 20's read: three recipes, session 18's twelve lost-search arms (the report set is the held-out one here)
+# sessions 20-21's read: three recipes, session 18's twelve lost-search arms (the report set is the held-out one here)
 SHIPPED=MATrack-edge-d3b-int8 RECIPES="int8 int8gates int8pc" DRIFT_SETS=dev_r20,synth \
 LOST_THRESHOLDS=0,0.1,0.2,0.3,0.4,0.5 \
 LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1.5:3:10:0.3:20,1.5:3:10:0.5,1.5:2:0,1.5:2:3:0.3,1.5:2:10:0.3,1.5:2:10:0.5:20 \
