@@ -417,7 +417,8 @@ def ablations(path: Path, frames, box, threads: int, n: int) -> dict:
 
 def profile_graph1(path: Path, threads: int, n: int, top: int = 12) -> dict:
     """onnxruntime's per-node profile of graph 1 over ``n`` runs, summed by operator type: the top
-    ops with their share of the node time, and the node count per type."""
+    ops with their share of the node time and the node count per type; and the top single nodes
+    (one heavy node hides inside its type's sum, e.g. the head's first conv among the stem's)."""
     so = ort.SessionOptions()
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.intra_op_num_threads = threads
@@ -431,17 +432,25 @@ def profile_graph1(path: Path, threads: int, n: int, top: int = 12) -> dict:
             sess.run(None, feeds)
         trace = json.loads(Path(sess.end_profiling()).read_text())
     by_op: dict[str, float] = {}
-    nodes: dict[str, set] = {}
+    by_node: dict[str, float] = {}
+    op_of: dict[str, str] = {}
     for ev in trace:
         if ev.get("cat") == "Node" and ev.get("name", "").endswith("_kernel_time"):
-            op = ev.get("args", {}).get("op_name", "?")
+            node = ev["name"].removesuffix("_kernel_time")
+            op_of[node] = op = ev.get("args", {}).get("op_name", "?")
             by_op[op] = by_op.get(op, 0.0) + ev["dur"]
-            nodes.setdefault(op, set()).add(ev["name"])
+            by_node[node] = by_node.get(node, 0.0) + ev["dur"]
     total = sum(by_op.values()) or 1.0
-    ranked = sorted(by_op.items(), key=lambda kv: -kv[1])
-    return {"runs": n, "node_ms_per_run": total / 1000 / n, "optimized_nodes": sum(len(v) for v in nodes.values()),
-            "top_ops": [{"op": op, "share": round(us / total, 4), "ms_per_run": round(us / 1000 / n, 4),
-                         "nodes": len(nodes[op])} for op, us in ranked[:top]]}
+    count = {op: sum(1 for o in op_of.values() if o == op) for op in by_op}
+
+    def share(us: float) -> dict:
+        return {"share": round(us / total, 4), "ms_per_run": round(us / 1000 / n, 4)}
+
+    return {"runs": n, "node_ms_per_run": total / 1000 / n, "optimized_nodes": len(op_of),
+            "top_ops": [{"op": op, **share(us), "nodes": count[op]}
+                        for op, us in sorted(by_op.items(), key=lambda kv: -kv[1])[:top]],
+            "top_nodes": [{"node": node, "op": op_of[node], **share(us)}
+                          for node, us in sorted(by_node.items(), key=lambda kv: -kv[1])[:top]]}
 
 
 def torch_backend_for(meta):

@@ -30,6 +30,10 @@ def test_fps_benchmark_writes_json(micro_export, tmp_path):
     prof = rep["profile"]["fp32"]
     assert prof["optimized_nodes"] > 10 and 0.99 <= sum(o["share"] for o in prof["top_ops"]) <= 1.0001 or \
         len(prof["top_ops"]) == 12
+    nodes = prof["top_nodes"]  # single nodes, heaviest first, each no heavier than its op type's sum
+    assert nodes and [x["share"] for x in nodes] == sorted((x["share"] for x in nodes), reverse=True)
+    by_op = {o["op"]: o["share"] for o in prof["top_ops"]}
+    assert all(x["share"] <= by_op.get(x["op"], 1.0) for x in nodes)
     assert rep["summary"]["tracker_default"]["threads"] == "default"
     for key in ("fps", "p50_ms", "p90_ms", "p99_ms", "graph1_ms", "ntc_ms", "crop_ms", "decode_ms",
                 "outside_sessions_fraction"):
