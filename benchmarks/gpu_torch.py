@@ -94,7 +94,7 @@ def bench(model, device: torch.device, dtype: str, mode: str, frames: int, warmu
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--configs", default="edge,base")
-    ap.add_argument("--checkpoint", help="weights for the edge rows (e.g. checkpoints/edge_real.pt)")
+    ap.add_argument("--checkpoint", help="weights for the edge rows (e.g. checkpoints/edge_d2n.pt, the shipped model's)")
     ap.add_argument("--dtypes", default="fp32,bf16,fp16")
     ap.add_argument("--modes", default="eager,compile")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -124,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         g1_flops, g2_flops = count_graph_flops(model.cpu())
         model.to(device)
         report["configs"][name] = {"params_m": count_parameters(model) / 1e6, "graph1_gflops": g1_flops / 1e9,
-                                   "graph2_gflops": g2_flops / 1e9}
+                                   "graph2_gflops": g2_flops / 1e9,
+                                   "weights": args.checkpoint if name == "edge" and args.checkpoint else "random init",
+                                   "depth": model.config.depth}
         for dtype in dtypes:
             for mode in modes:
                 try:

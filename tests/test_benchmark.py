@@ -179,15 +179,18 @@ def test_ntc_ablation_restarts_run_every_segment(micro_export, tmp_path):
         assert len(rep[arm]["per_sequence"]) == 2  # still one entry per sequence
 
 
-def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path):
+@pytest.mark.parametrize("checkpoint, weights, depth", [
+    (None, "random init", 4),  # the edge configuration as it is defined
+    ("checkpoints/edge_d2n.pt", "checkpoints/edge_d2n.pt", 2),  # what gpu.sh times: the shipped 2-block model
+])
+def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path, checkpoint, weights, depth):
     """The GPU script's logic, on the CPU (eager only: compiling takes minutes here)."""
-    import pytest
-
     pytest.importorskip("torch")
     out = tmp_path / "gpu.json"
+    extra = ["--checkpoint", str(ROOT / checkpoint)] if checkpoint else []
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "gpu_torch.py"), "--configs", "edge",
                         "--dtypes", "fp32,bf16", "--modes", "eager", "--device", "cpu", "--frames", "3",
-                        "--warmup", "1", "--json", str(out)], capture_output=True, text=True, timeout=300)
+                        "--warmup", "1", "--json", str(out), *extra], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     rep = json.loads(out.read_text())
     assert [(row["config"], row["dtype"], row["mode"]) for row in rep["rows"]] == [("edge", "fp32", "eager"),
@@ -195,6 +198,7 @@ def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path):
     assert all(row["fps"] > 0 and row["p50_ms"] <= row["p99_ms"] and row["graph2_p50_ms"] > 0 for row in rep["rows"])
     edge = rep["configs"]["edge"]
     assert 0.3 < edge["graph1_gflops"] < 1.5 and 0 < edge["graph2_gflops"] < edge["graph1_gflops"]
+    assert edge["weights"].endswith(weights) and edge["depth"] == depth
 
 
 def test_gpu_torch_benchmark_rejects_unknown_dtype(tmp_path):
