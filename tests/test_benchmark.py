@@ -561,3 +561,29 @@ def test_vanish_probe_writes_named_rows_and_exits_on_the_test_scene(micro_export
     assert row["trials"][0]["seed"] == script.TEST_SCENE
     with pytest.raises(SystemExit):
         script.main([str(g1), "--names", "a,b"])  # two names for one model
+
+
+def test_ort_modes_benchmark_times_every_setting(micro_export, tmp_path):
+    _, g1 = micro_export
+    out = tmp_path / "modes.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ort_modes.py"), str(g1), "--rounds", "2",
+                        "--runs", "2", "--settle-ms", "0", "--json", str(out)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads(out.read_text())["settings"]
+    assert set(rows) >= {"sequential_1", "sequential_2", "parallel_1x2"}
+    assert rows["sequential_1"]["vs_sequential_1_by_round"] == 1.0
+    assert all(row["median_ms"] > 0 for row in rows.values())
+    assert rows["parallel_2x2"]["parallel"] and not rows["sequential_2_block4"]["parallel"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["missing.onnx"], "not found"),
+    (["MODEL", "--rounds", "0"], "must be >= 1"),
+])
+def test_ort_modes_benchmark_rejects_bad_arguments(micro_export, args, message):
+    _, g1 = micro_export
+    args = [str(g1) if a == "MODEL" else a for a in args]
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ort_modes.py"), *args], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and message in r.stderr
