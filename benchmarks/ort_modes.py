@@ -7,19 +7,24 @@ less than 2x; what the session options buy before they go into the runtime).
 Settings: sequential execution at 1 and 2 intra-op threads, 2 threads with onnxruntime's
 ``session.dynamic_block_base`` (finer work splitting: 2, 4, 8), and parallel execution (inter-op
 threads run independent branches at once) with 1 or 2 intra-op threads. Each round runs every setting
-once, in a fresh random order, with a pause after each (as ``fps.py`` does), on random inputs; the
-ratio to 1 thread is the median of the per-round ratios. Run it on a quiet machine.
+once, in a fresh random order, with a pause after each (as ``fps.py`` does), on random inputs
+(``fps.random_feeds``); each setting's speed against 1 thread is ``fps.round_ratio`` (the median of the
+per-round ratios, its 95% interval and verdict; > 1 = faster). Run it on a quiet machine.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fps import random_feeds, round_ratio  # noqa: E402  (one home for random inputs and the by-round ratio)
 
 # name -> (intra-op threads, inter-op threads, parallel execution, dynamic_block_base or None)
 SETTINGS = {
@@ -42,15 +47,6 @@ def session(path: str, intra: int, inter: int, parallel: bool, block_base: int |
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
 
-def random_feed(sess: ort.InferenceSession, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    feed = {}
-    for i in sess.get_inputs():
-        shape = [d if isinstance(d, int) else 1 for d in i.shape]
-        feed[i.name] = (rng.integers(0, 256, shape, dtype=np.uint8) if i.type == "tensor(uint8)"
-                        else rng.standard_normal(shape).astype(np.float32))
-    return feed
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", help="graph 1 .onnx")
@@ -65,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"model {args.model} not found (expected a graph-1 .onnx file)")
     rng = np.random.default_rng(0)
     sessions = {name: session(args.model, *spec) for name, spec in SETTINGS.items()}
-    feed = random_feed(next(iter(sessions.values())), rng)
+    feed = random_feeds(next(iter(sessions.values())), rng)
     times: dict[str, list[float]] = {name: [] for name in sessions}
     names = list(sessions)
     for _ in range(args.rounds):
@@ -78,14 +74,16 @@ def main(argv: list[str] | None = None) -> int:
                 s.run(None, feed)
             times[names[k]].append((time.perf_counter() - t0) / args.runs * 1e3)
             time.sleep(args.settle_ms / 1e3)
-    base = np.array(times["sequential_1"])
+    fps_rows = {name: {"round_fps": [1e3 / ms for ms in t]} for name, t in times.items()}
     rows = {name: {"intra_op_threads": SETTINGS[name][0], "inter_op_threads": SETTINGS[name][1],
                    "parallel": SETTINGS[name][2], "dynamic_block_base": SETTINGS[name][3],
                    "median_ms": round(float(np.median(t)), 3),
-                   "vs_sequential_1_by_round": round(float(np.median(np.array(t) / base)), 3)}
+                   "speed_vs_sequential_1": round_ratio(fps_rows[name], fps_rows["sequential_1"])}
             for name, t in times.items()}
     for name, r in rows.items():
-        print(f"{name:22s} {r['median_ms']:8.3f} ms  x{r['vs_sequential_1_by_round']:.3f} of 1 thread")
+        v = r["speed_vs_sequential_1"]
+        print(f"{name:22s} {r['median_ms']:8.3f} ms  {v['median']:.3f}x the speed of 1 thread "
+              f"{v.get('median_ci95', '')} {v.get('verdict', '')}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"model": Path(args.model).name, "onnxruntime": ort.__version__,

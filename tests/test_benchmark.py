@@ -572,7 +572,7 @@ def test_ort_modes_benchmark_times_every_setting(micro_export, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     rows = json.loads(out.read_text())["settings"]
     assert set(rows) >= {"sequential_1", "sequential_2", "parallel_1x2"}
-    assert rows["sequential_1"]["vs_sequential_1_by_round"] == 1.0
+    assert rows["sequential_1"]["speed_vs_sequential_1"]["median"] == 1.0
     assert all(row["median_ms"] > 0 for row in rows.values())
     assert rows["parallel_2x2"]["parallel"] and not rows["sequential_2_block4"]["parallel"]
 
