@@ -120,6 +120,9 @@ class Sprite:
     vel: np.ndarray
     scale: float = 1.0
     scale_rate: float = 0.0
+    # canvas box (x, y, w, h) the texture was cut from, or None: a target cut from its own background is
+    # camouflaged there (the held-out failure of session 22, night_1000000: a slow walk onto that patch)
+    origin: np.ndarray | None = None
 
     @property
     def base_size(self) -> np.ndarray:
@@ -130,15 +133,17 @@ def make_target(rng: np.random.Generator, canvas: np.ndarray, min_side: int, max
     side = float(np.exp(rng.uniform(np.log(min_side), np.log(max_side))))
     aspect = float(np.exp(rng.uniform(-0.8, 0.8)))
     w, h = max(int(side * np.sqrt(aspect)), 4), max(int(side / np.sqrt(aspect)), 4)
-    src = procedural_texture(rng, 64, 64) if rng.random() < 0.5 else canvas
+    from_canvas = rng.random() >= 0.5
+    src = canvas if from_canvas else procedural_texture(rng, 64, 64)
     y0, x0 = int(rng.integers(0, src.shape[0] - 16)), int(rng.integers(0, src.shape[1] - 16))
     patch = src[y0:y0 + max(h, 16), x0:x0 + max(w, 16)]
+    origin = np.array([x0, y0, patch.shape[1], patch.shape[0]], np.float64) if from_canvas else None
     tex = cv2.resize(patch, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
     tex = np.clip(tex * rng.uniform(0.6, 1.6, 3) + rng.uniform(-40, 80, 3), 0, 255)
     if rng.random() < 0.5:  # vehicles and UAVs at night carry lights
         cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
         cv2.circle(tex, (cx, cy), max(1, min(w, h) // 5), (255, 255, 255), -1)
-    return Sprite(tex.astype(np.uint8), _shape_mask(rng, h, w), np.zeros(2), np.zeros(2))
+    return Sprite(tex.astype(np.uint8), _shape_mask(rng, h, w), np.zeros(2), np.zeros(2), origin=origin)
 
 
 def make_look_alike(rng: np.random.Generator, target: Sprite, centre: np.ndarray, spread: np.ndarray,
@@ -256,6 +261,19 @@ class Scene:
     def view_transform(self) -> np.ndarray:
         cfg, z = self.cfg, self.zoom
         return np.array([[z, 0, cfg.width / 2 - z * self.cam[0]], [0, z, cfg.height / 2 - z * self.cam[1]]])
+
+    def decoy_centres(self) -> list[np.ndarray]:
+        """Frame points (x, y) where something looks like the target in the current view: the look-alikes'
+        centres and, for a target whose texture was cut from the background (:attr:`Sprite.origin`), that
+        patch's centre; only points inside the frame. Hard negatives for training (sources.py)."""
+        m = self.view_transform()
+        to_view = lambda p: m[:, :2] @ p + m[:, 2]  # noqa: E731
+        points = [to_view(d.pos) for d in self.distractors]
+        origin = self.target.origin
+        if origin is not None:
+            points.append(to_view(origin[:2] + origin[2:] / 2))
+        w, h = self.cfg.width, self.cfg.height
+        return [p for p in points if 0 <= p[0] < w and 0 <= p[1] < h]
 
     def render(self, night: LowLightParams | None = None) -> tuple[np.ndarray, np.ndarray, float]:
         """One frame (BGR uint8), the target box (NaN if invisible) and the visible fraction."""

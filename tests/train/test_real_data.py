@@ -201,3 +201,81 @@ def test_synthetic_source_with_look_alikes_gives_three_views():
     assert len(views) == 3
     assert all(f.shape == (240, 320, 3) and f.dtype == np.uint8 for f, _, _ in views)
     assert views[0][2] and np.isfinite(views[0][1]).all()
+
+
+@pytest.mark.parametrize("offset, origin, expected", [
+    # a look-alike at the view's centre, none cut from the background: the frame centre
+    ((0.0, 0.0), None, [(160.0, 120.0)]),
+    # a look-alike 40 px right of the centre, and the background patch the target came from
+    ((40.0, 0.0), (100.0, 80.0, 20.0, 10.0), [(200.0, 120.0), "origin"]),
+    # a look-alike far outside the view: nothing to centre a crop on
+    ((5000.0, 0.0), None, []),
+])
+def test_decoy_centres_are_the_look_alikes_and_the_camouflage_patch_in_view(offset, origin, expected):
+    from matrack_rt.synth import TRAIN_SEEDS, Scene, SceneConfig, make_look_alike
+
+    scene = Scene(TRAIN_SEEDS.start + 3, SceneConfig(width=320, height=240, max_distractors=0), "train")
+    scene.zoom = 1.0
+    d = make_look_alike(np.random.default_rng(0), scene.target, scene.cam, np.zeros(2), 0.0)
+    d.pos = scene.cam + np.array(offset)
+    scene.distractors = [d]
+    scene.target.origin = None if origin is None else np.array(origin)
+    m = scene.view_transform()
+    want = [m[:, :2] @ (np.array(origin[:2]) + np.array(origin[2:]) / 2) + m[:, 2] if e == "origin" else np.array(e)
+            for e in expected]
+    want = [p for p in want if 0 <= p[0] < 320 and 0 <= p[1] < 240]
+    got = scene.decoy_centres()
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, atol=1e-9)
+
+
+def test_a_target_cut_from_the_background_remembers_where():
+    from matrack_rt.synth import make_target
+
+    canvas = np.random.default_rng(1).integers(0, 255, (200, 300, 3), dtype=np.uint8)
+    origins = [make_target(np.random.default_rng(s), canvas, 8, 40).origin for s in range(20)]
+    cut = [o for o in origins if o is not None]
+    assert 0 < len(cut) < 20  # about half the targets take their texture from the canvas
+    for x, y, w, h in cut:
+        assert 0 <= x and 0 <= y and x + w <= 300 and y + h <= 200 and w >= 16 and h >= 16
+
+
+@pytest.mark.parametrize("probability, has_decoy", [(0.0, False), (1.0, True)])
+def test_synthetic_source_search_view_names_a_decoy_when_asked(probability, has_decoy):
+    src = build_source("synthetic", look_alike_probability=1.0, decoy_probability=probability)
+    views = [src.sample(np.random.default_rng(s)) for s in range(4)]
+    assert all(len(v[0]) == 3 and len(v[1]) == 3 for v in views)  # templates never carry one
+    assert any(len(v[2]) == 4 for v in views) == has_decoy  # a look-alike is always placed, so one is in view
+    for v in views:
+        if len(v[2]) == 4:
+            x, y = v[2][3]
+            assert 0 <= x < 320 and 0 <= y < 240
+
+
+@pytest.mark.parametrize("probability", [-0.1, 1.5, True])
+def test_synthetic_source_rejects_a_bad_decoy_probability(probability):
+    with pytest.raises(DatasetError, match="decoy_probability"):
+        build_source("synthetic", decoy_probability=probability)
+
+
+@pytest.mark.parametrize("target_xy, visible", [
+    ((150.0, 150.0), False),  # far from the decoy: the crop on the decoy shows no target
+    ((66.0, 60.0), True),     # beside it (6 px; the region is 20 px): the crop holds the target, the label
+])
+def test_negative_crops_centre_on_the_decoy(target_xy, visible):
+    from matrack_rt.config import get_config
+    from matrack_rt.train.data import JitterConfig, make_sample
+
+    cfg = get_config("edge").replace(search_min_side=16)
+    jit = JitterConfig(search_scale=0, search_center=0, flip_probability=0, blur_probability=0, color_jitter=0,
+                       negative_probability=1.0)
+    frame = np.zeros((200, 200, 3), np.uint8)
+    frame[58:63, 58:63] = 255  # the decoy: a bright 5 px square centred at (60, 60)
+    box = np.array([target_xy[0] - 2.5, target_xy[1] - 2.5, 5.0, 5.0])
+    s = make_sample([(frame, box, True)] * 2 + [(frame, box, True, np.array([60.0, 60.0]))], cfg, jit,
+                    np.random.default_rng(0))
+    search = s["search"].numpy()
+    c = cfg.search_size // 2
+    assert search[c - 1:c + 1, c - 1:c + 1].min() > 200  # the decoy sits at the crop's centre
+    assert bool(s["visible"]) == visible

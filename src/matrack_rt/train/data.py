@@ -67,11 +67,13 @@ def _safe_box(box: np.ndarray, frame: np.ndarray) -> np.ndarray:
 
 
 def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: np.random.Generator) -> dict:
-    (fs, bs, _), (fd, bd, _), (fx, bx, visible) = views
+    (fs, bs, _), (fd, bd, _), (fx, bx, visible, *decoy) = views
     bs, bd = _safe_box(bs, fs), _safe_box(bd, fd)
     negative = rng.random() < jit.negative_probability
     ref = _safe_box(bx, fx)
-    if negative:  # centre the search crop on a random place of the frame instead of the target
+    if negative and decoy:  # centre the search crop on the decoy, the region sized as for the target
+        ref = np.array([decoy[0][0] - ref[2] / 2, decoy[0][1] - ref[3] / 2, ref[2], ref[3]])
+    elif negative:  # centre the search crop on a random place of the frame instead of the target
         h, w = fx.shape[:2]
         side = np.sqrt(ref[2] * ref[3])
         ref = np.array([rng.uniform(0, w - side), rng.uniform(0, h - side), ref[2], ref[3]])

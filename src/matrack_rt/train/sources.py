@@ -2,7 +2,9 @@
 views, as trackers use COCO), and tracking datasets (GOT-10k, LaSOT, TrackingNet, COCO folders).
 
 A source's ``sample(rng)`` returns three ``(frame, box, visible)`` views: the static template, the
-dynamic template and the search frame, boxes in frame pixels (x, y, w, h).
+dynamic template and the search frame, boxes in frame pixels (x, y, w, h). The search view may carry a
+fourth element, a decoy: a frame point (x, y) where something looks like the target, on which a
+target-absent search crop is then centred (``data.make_sample``) instead of a random place.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from ..eval.datasets import Sequence, load_dataset
 from ..lowlight import apply_low_light, sample_low_light
 from ..synth import TRAIN_SEEDS, Scene, SceneConfig, background_canvas, make_look_alike
 
-View = tuple[np.ndarray, np.ndarray, bool]
+View = tuple[np.ndarray, np.ndarray, bool]  # the search view may add a decoy point (module docstring)
 
 
 class Source(Protocol):
@@ -48,13 +50,20 @@ def place_look_alike_beside(scene: Scene, rng: np.random.Generator, near: tuple[
 class SyntheticSource:
     """Three frames of one synthetic night scene (train seeds only), gaps of up to ``max_gap``; with
     ``look_alike_probability`` a look-alike starts beside the target (:func:`place_look_alike_beside`),
-    ``look_alike_near`` target sides away (centre to centre; below 1 the two overlap)."""
+    ``look_alike_near`` target sides away (centre to centre; below 1 the two overlap). With
+    ``decoy_probability`` the search view names one of the scene's decoys (:meth:`Scene.decoy_centres`:
+    a look-alike, or the background patch a camouflaged target's texture came from), so that a
+    target-absent crop is centred on it: DaSiamRPN's distractor-aware hard negatives (ours, session 23:
+    the held-out failures are walks onto such decoys at scores of 0.8-0.94, and random-place negatives
+    seldom show one)."""
 
     def __init__(self, width: int = 320, height: int = 240, max_gap: int = 30,
                  look_alike_probability: float = 0.0,
-                 look_alike_near: tuple[float, float] | list[float] = (1.0, 2.5)) -> None:
-        if not 0.0 <= look_alike_probability <= 1.0:
-            raise DatasetError(f"look_alike_probability must be in [0, 1], got {look_alike_probability}")
+                 look_alike_near: tuple[float, float] | list[float] = (1.0, 2.5),
+                 decoy_probability: float = 0.0) -> None:
+        for name, p in (("look_alike_probability", look_alike_probability), ("decoy_probability", decoy_probability)):
+            if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
+                raise DatasetError(f"{name} must be in [0, 1], got {p!r}")
         near = tuple(look_alike_near) if isinstance(look_alike_near, (tuple, list)) else ()
         if (len(near) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in near)
                 or not 0.0 <= near[0] <= near[1]):
@@ -64,6 +73,7 @@ class SyntheticSource:
         self.max_gap = max_gap
         self.look_alike_probability = look_alike_probability
         self.look_alike_near = (float(near[0]), float(near[1]))
+        self.decoy_probability = float(decoy_probability)
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         seed = int(rng.integers(TRAIN_SEEDS.start, TRAIN_SEEDS.stop))
@@ -83,6 +93,11 @@ class SyntheticSource:
                     scene.target.pos = scene.cam.copy()
                     scene.occluders = []
             views.append((frame, box, bool(vis > 0.3 and np.isfinite(box).all())))
+            # drawn only when enabled, so configs without decoys keep their sample streams
+            if k == 2 and self.decoy_probability and rng.random() < self.decoy_probability:
+                decoys = scene.decoy_centres()
+                if decoys:
+                    views[2] = (*views[2], decoys[int(rng.integers(len(decoys)))])
             if k == 0 and look_alike:  # after the static template, whose loop may re-centre the target
                 place_look_alike_beside(scene, rng, self.look_alike_near)
         return views
