@@ -279,3 +279,27 @@ def test_negative_crops_centre_on_the_decoy(target_xy, visible):
     c = cfg.search_size // 2
     assert search[c - 1:c + 1, c - 1:c + 1].min() > 200  # the decoy sits at the crop's centre
     assert bool(s["visible"]) == visible
+
+
+@pytest.mark.parametrize("decoy_probability, distractor_probability, decoys", [
+    (0.0, 1.0, False),  # off: three plain views, the same stream as before the option
+    (1.0, 0.0, False),  # no distractor in the scene: nothing to name
+    (1.0, 1.0, True),   # every search view names one of its distractors' centres
+])
+def test_stamp_source_names_a_distractor_as_the_decoy(stamp_root, decoy_probability, distractor_probability, decoys):
+    plain = build_source("stamps", str(stamp_root), distractor_probability=distractor_probability)
+    src = build_source("stamps", str(stamp_root), distractor_probability=distractor_probability,
+                       decoy_probability=decoy_probability)
+    for seed in range(6):
+        views, before = src.sample(np.random.default_rng(seed)), plain.sample(np.random.default_rng(seed))
+        assert [len(v) for v in views] == [3, 3, 4 if decoys else 3]
+        for v, b in zip(views, before):  # the frames do not depend on the option
+            np.testing.assert_array_equal(v[0], b[0])
+        if decoys:
+            x, y = views[2][3]
+            assert 0 <= x <= 480 and 0 <= y <= 360
+
+
+def test_stamp_source_rejects_a_bad_decoy_probability(stamp_root):
+    with pytest.raises(DatasetError, match="decoy_probability"):
+        build_source("stamps", str(stamp_root), decoy_probability=2.0)

@@ -218,10 +218,16 @@ class StampSource:
     frames (``ROOT/backgrounds/*.jpg``): exact boxes for real appearance. Between the three views the
     object moves, changes scale, turns a little and changes brightness; the camera pans; look-alike
     distractors (the same or another cut-out) appear with ``distractor_probability``; the whole frame
-    goes through the low-light model with ``night_probability``."""
+    goes through the low-light model with ``night_probability``. With ``decoy_probability`` the search view
+    names one of those distractors as its decoy (:class:`SyntheticSource`)."""
 
     def __init__(self, root: str | Path, night_probability: float = 0.5, distractor_probability: float = 0.3,
-                 min_side: float = 10.0, max_side: float = 110.0, width: int = 480, height: int = 360) -> None:
+                 min_side: float = 10.0, max_side: float = 110.0, width: int = 480, height: int = 360,
+                 decoy_probability: float = 0.0) -> None:
+        if isinstance(decoy_probability, bool) or not isinstance(decoy_probability, (int, float)) \
+                or not 0.0 <= decoy_probability <= 1.0:
+            raise DatasetError(f"decoy_probability must be in [0, 1], got {decoy_probability!r}")
+        self.decoy_probability = float(decoy_probability)
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"stamp source root {root} is not a folder")
@@ -294,6 +300,9 @@ class StampSource:
             if night:
                 frame = apply_low_light(frame, night, rng)
             views.append((frame, box if box is not None else np.full(4, np.nan), bool(visible)))
+        # drawn only when enabled, after every other draw, so configs without decoys keep their streams
+        if distractors and self.decoy_probability and rng.random() < self.decoy_probability:
+            views[2] = (*views[2], distractors[int(rng.integers(len(distractors)))][2].copy())
         return views
 
 
