@@ -35,7 +35,9 @@ until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_
 #     40,000 -> 43,000 -> 44,000 -> 45,500 -> 46,123 -> 47,500 -> 48,446 -> 49,350, the config's comments record
 #     each; the presence term from 37,700, wide crops from 41,000, twice the target-absent crops from 45,500).
 #     checkpoints/edge_d2n.pt is the shipped step-49,350 compact (session 21); the config resumes the line from the
-#     stage after it (session 22: the template-floor branch was judged and not shipped; the main line goes on).
+#     stage after it (session 22: the template-floor branch was judged and not shipped; session 23: the main-line
+#     stage to 51,000 was judged and not shipped, its compact checkpoints/edge_d2n_s23.pt; the config now runs the
+#     decoy-negative branch from it, README deviation 27).
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
