@@ -262,16 +262,20 @@ class Scene:
         cfg, z = self.cfg, self.zoom
         return np.array([[z, 0, cfg.width / 2 - z * self.cam[0]], [0, z, cfg.height / 2 - z * self.cam[1]]])
 
+    def to_view(self, point: np.ndarray, m: np.ndarray | None = None) -> np.ndarray:
+        """A canvas point in frame pixels (``m``: :meth:`view_transform`, if already at hand)."""
+        m = self.view_transform() if m is None else m
+        return m[:, :2] @ point + m[:, 2]
+
     def decoy_centres(self) -> list[np.ndarray]:
         """Frame points (x, y) where something looks like the target in the current view: the look-alikes'
         centres and, for a target whose texture was cut from the background (:attr:`Sprite.origin`), that
         patch's centre; only points inside the frame. Hard negatives for training (sources.py)."""
         m = self.view_transform()
-        to_view = lambda p: m[:, :2] @ p + m[:, 2]  # noqa: E731
-        points = [to_view(d.pos) for d in self.distractors]
+        points = [self.to_view(d.pos, m) for d in self.distractors]
         origin = self.target.origin
         if origin is not None:
-            points.append(to_view(origin[:2] + origin[2:] / 2))
+            points.append(self.to_view(origin[:2] + origin[2:] / 2, m))
         w, h = self.cfg.width, self.cfg.height
         return [p for p in points if 0 <= p[0] < w and 0 <= p[1] < h]
 
@@ -281,16 +285,15 @@ class Scene:
         m = self.view_transform()
         frame = cv2.warpAffine(self.canvas, m, (cfg.width, cfg.height), flags=cv2.INTER_LINEAR,
                                borderMode=cv2.BORDER_REFLECT)
-        to_view = lambda p: m[:, :2] @ p + m[:, 2]  # noqa: E731
         for d in self.distractors:
-            paste(frame, d, to_view(d.pos), d.scale * self.zoom)
+            paste(frame, d, self.to_view(d.pos, m), d.scale * self.zoom)
         t = self.target
         full = np.zeros(frame.shape[:2], bool)
-        tgt_mask = paste(frame, t, to_view(t.pos), t.scale * self.zoom)
+        tgt_mask = paste(frame, t, self.to_view(t.pos, m), t.scale * self.zoom)
         # full-size mask (ignoring frame borders) for the visible fraction
         area = float(np.prod(t.base_size * t.scale * self.zoom)) * (t.mask > 127).mean()
         for centre, size, colour in self.occluders:
-            c, s = to_view(centre), size * self.zoom
+            c, s = self.to_view(centre, m), size * self.zoom
             p1, p2 = (c - s / 2).astype(int), (c + s / 2).astype(int)
             cv2.rectangle(frame, tuple(int(v) for v in p1), tuple(int(v) for v in p2), colour, -1)
             full[max(p1[1], 0):max(p2[1] + 1, 0), max(p1[0], 0):max(p2[0] + 1, 0)] = True

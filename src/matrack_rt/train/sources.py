@@ -24,6 +24,13 @@ from ..synth import TRAIN_SEEDS, Scene, SceneConfig, background_canvas, make_loo
 View = tuple[np.ndarray, np.ndarray, bool]  # the search view may add a decoy point (module docstring)
 
 
+def _check_probability(name: str, value) -> float:
+    """``value`` as a float if it is a number in [0, 1] (a bool is not), else DatasetError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise DatasetError(f"{name} must be in [0, 1], got {value!r}")
+    return float(value)
+
+
 class Source(Protocol):
     def sample(self, rng: np.random.Generator) -> list[View]: ...
 
@@ -61,9 +68,8 @@ class SyntheticSource:
                  look_alike_probability: float = 0.0,
                  look_alike_near: tuple[float, float] | list[float] = (1.0, 2.5),
                  decoy_probability: float = 0.0) -> None:
-        for name, p in (("look_alike_probability", look_alike_probability), ("decoy_probability", decoy_probability)):
-            if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p <= 1.0:
-                raise DatasetError(f"{name} must be in [0, 1], got {p!r}")
+        self.look_alike_probability = _check_probability("look_alike_probability", look_alike_probability)
+        self.decoy_probability = _check_probability("decoy_probability", decoy_probability)
         near = tuple(look_alike_near) if isinstance(look_alike_near, (tuple, list)) else ()
         if (len(near) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in near)
                 or not 0.0 <= near[0] <= near[1]):
@@ -71,9 +77,7 @@ class SyntheticSource:
                                f"got {look_alike_near!r}")
         self.cfg = SceneConfig(width=width, height=height, min_target=6, max_target=56)
         self.max_gap = max_gap
-        self.look_alike_probability = look_alike_probability
         self.look_alike_near = (float(near[0]), float(near[1]))
-        self.decoy_probability = float(decoy_probability)
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         seed = int(rng.integers(TRAIN_SEEDS.start, TRAIN_SEEDS.stop))
@@ -224,10 +228,7 @@ class StampSource:
     def __init__(self, root: str | Path, night_probability: float = 0.5, distractor_probability: float = 0.3,
                  min_side: float = 10.0, max_side: float = 110.0, width: int = 480, height: int = 360,
                  decoy_probability: float = 0.0) -> None:
-        if isinstance(decoy_probability, bool) or not isinstance(decoy_probability, (int, float)) \
-                or not 0.0 <= decoy_probability <= 1.0:
-            raise DatasetError(f"decoy_probability must be in [0, 1], got {decoy_probability!r}")
-        self.decoy_probability = float(decoy_probability)
+        self.decoy_probability = _check_probability("decoy_probability", decoy_probability)
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"stamp source root {root} is not a folder")
