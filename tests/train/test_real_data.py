@@ -303,3 +303,26 @@ def test_stamp_source_names_a_distractor_as_the_decoy(stamp_root, decoy_probabil
 def test_stamp_source_rejects_a_bad_decoy_probability(stamp_root):
     with pytest.raises(DatasetError, match="decoy_probability"):
         build_source("stamps", str(stamp_root), decoy_probability=2.0)
+
+
+def _one_otb_sequence(root):
+    """A two-frame OTB folder: the least a sequence source accepts."""
+    seq = root / "seqs" / "Tiny"
+    (seq / "img").mkdir(parents=True)
+    for i in (1, 2):
+        cv2.imwrite(str(seq / "img" / f"{i:04d}.jpg"), np.full((24, 32, 3), 90, np.uint8))
+    (seq / "groundtruth_rect.txt").write_text("5,6,10,12\n5,6,10,12\n")
+    return root / "seqs"
+
+
+@pytest.mark.parametrize("kind, option, value", [
+    ("stamps", "night_probability", 1.5),
+    ("stamps", "distractor_probability", -0.2),
+    ("stamps", "night_probability", "0.5"),      # a quoted number in the TOML is refused, not compared
+    ("still", "night_probability", True),
+    ("otb", "night_probability", 2.0),
+])
+def test_every_source_probability_is_checked_where_it_enters(kind, option, value, stamp_root, tmp_path):
+    root = {"stamps": str(stamp_root), "still": None, "otb": str(_one_otb_sequence(tmp_path))}[kind]
+    with pytest.raises(DatasetError, match=option):
+        build_source(kind, root, **{option: value})

@@ -111,7 +111,7 @@ class StillImageSource:
     """One image (natural or procedural), a random region as the target, three views of it."""
 
     def __init__(self, night_probability: float = 0.8) -> None:
-        self.night_probability = night_probability
+        self.night_probability = _check_probability("night_probability", night_probability)
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         h, w = 240, 320
@@ -141,7 +141,7 @@ class SequenceSource:
             raise DatasetError("SequenceSource needs at least one sequence with 2 or more frames")
         self.sequences = usable
         self.max_gap = max_gap
-        self.night_probability = night_probability
+        self.night_probability = _check_probability("night_probability", night_probability)
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         for _ in range(50):
@@ -229,12 +229,13 @@ class StampSource:
                  min_side: float = 10.0, max_side: float = 110.0, width: int = 480, height: int = 360,
                  decoy_probability: float = 0.0) -> None:
         self.decoy_probability = _check_probability("decoy_probability", decoy_probability)
+        self.night_probability = _check_probability("night_probability", night_probability)
+        self.distractor_probability = _check_probability("distractor_probability", distractor_probability)
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"stamp source root {root} is not a folder")
         self.stamps = _read_image_list(root / "stamps", "*.png", "cut-outs")
         self.backgrounds = _read_image_list(root / "backgrounds", "*.jpg", "backgrounds")
-        self.night_probability, self.distractor_probability = night_probability, distractor_probability
         self.min_side, self.max_side, self.size = min_side, max_side, (width, height)
 
     def _stamp(self, i: int) -> np.ndarray:
