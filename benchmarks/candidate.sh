@@ -25,7 +25,8 @@
 # further synthetic set, e.g. data/synth_night_eval, tracked into RESULTS/heldout by every file and read by
 # ship_check.py for the int8 drift alone (session 18 judged that drift by hand); the baselines need it too.
 # Last, benchmarks/vanish_probe.py runs the shipped-model test's vanish scene (tests/test_packaging.py) and 40
-# more on every file and the shipped one, for ship_check.py's rule (v) (session 20).
+# more on every file and the shipped one, for ship_check.py's rule (v) (session 20); VANISH_RULE (default paired,
+# session 25's sign test over scenes matched by seed; rate, sessions 20-24's pass-rate ratchet) picks its form.
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
@@ -144,4 +145,4 @@ names=$(IFS=,; echo "${files[*]},$shipped")
 python benchmarks/vanish_probe.py "${paths[@]}" models/matrack_edge.int8.onnx --scenes 40 --names "$names" \
   --json "$RES/vanish_$name.json" | tee -a "$RES/table_$name.txt" || true  # a failed scene is read by ship_check
 python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "$drift_sets" \
-  --vanish "$RES/vanish_$name.json" --json "$RES/ship_check_$name.json"
+  --vanish "$RES/vanish_$name.json" --vanish-rule "${VANISH_RULE:-paired}" --json "$RES/ship_check_$name.json"

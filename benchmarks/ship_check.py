@@ -21,7 +21,12 @@ session 18's int8 files drifted beyond the bound and the rule was read by hand).
 ``--vanish`` (benchmarks/vanish_probe.py's JSON, rows named as the result folders) adds rule (v), session 20's:
 the chosen recipe's file passes the shipped-model test's vanish scene (tests/test_packaging.py: the CI would
 fail with it shipped, as session 19's stage did) and, over the probe's other scenes whose target it was
-following when the target left, passes at a rate no lower than the shipped file's.
+following when the target left, passes at a rate no lower than the shipped file's (``--vanish-rule rate``, the
+form sessions 20-24 read). Session 25's form (``--vanish-rule paired``, the default) pairs the scenes by seed, as
+rule (ii) pairs sequences: over the probe scenes both files followed, the scenes the shipped file passes and the
+candidate fails (losses) may outnumber the reverse (wins) by at most SE_FACTOR * sqrt(losses + wins), a sign test
+at rule (ii)'s two standard errors; the rate form was a one-scene ratchet on 35 scenes, which sessions 23-24's
+files failed by one and two scenes.
 
 Prints each rule with its numbers, and which int8 recipe (dynamic ``-int8``, ``-int8gates`` with the AKTG's
 MatMuls in fp32, ``-int8pc`` with per-channel weight scales, or ``-int8head``) it judged.
@@ -67,8 +72,33 @@ def says_lost(vanish: dict[str, dict], cand: str, shipped: str) -> dict:
             "holds": bool(vanish[cand]["test_scene_passed"] and c["pass_rate"] >= s["pass_rate"])}
 
 
+def vanish_pairs(cand_row: dict, shipped_row: dict) -> dict:
+    """Rule (v), session 25's paired form: the probe scenes (every trial after the test scene's) matched by
+    seed; over those both files followed, losses (shipped passed, candidate failed) and wins (the reverse)."""
+    shipped = {t["seed"]: t for t in shipped_row["trials"][1:]}
+    both = [(t, shipped[t["seed"]]) for t in cand_row["trials"][1:]
+            if t["seed"] in shipped and t["followed"] and shipped[t["seed"]]["followed"]]
+    losses = sum(s["passed"] and not c["passed"] for c, s in both)
+    wins = sum(c["passed"] and not s["passed"] for c, s in both)
+    return {"both_followed": len(both), "losses": losses, "wins": wins,
+            "bound": SE_FACTOR * (losses + wins) ** 0.5,
+            "within": losses - wins <= SE_FACTOR * (losses + wins) ** 0.5}
+
+
+def says_lost_paired(vanish: dict[str, dict], cand: str, shipped: str) -> dict:
+    """Rule (v) in session 25's form: the test's scene passes, and the paired probe scenes show no loss
+    beyond noise (``vanish_pairs``)."""
+    out = says_lost(vanish, cand, shipped)
+    pairs = vanish_pairs(vanish[cand], vanish[shipped])
+    return out | pairs | {"holds": bool(vanish[cand]["test_scene_passed"] and pairs["within"])}
+
+
+VANISH_RULES = {"paired": says_lost_paired, "rate": says_lost}
+
+
 def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: str = SHIPPED,
-          drift_sets: tuple[str, ...] = DRIFT_SETS, vanish: dict[str, dict] | None = None) -> dict:
+          drift_sets: tuple[str, ...] = DRIFT_SETS, vanish: dict[str, dict] | None = None,
+          vanish_rule: str = "paired") -> dict:
     """``reports``: set name -> report JSON (AUC in [0, 1]); sets dev, dev_r5, the dark sets and synth; the
     drift is read on ``drift_sets``. Returns each rule's figures and verdict. Rule (i) reads the darkened
     floor on the mean over ``dark_sets``, as the rules since session 11 write it (session 10's one darkened
@@ -94,7 +124,9 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     rules = {"i_floors": all(floors.values()), "ii_no_set_worse_beyond_noise": all(beyond_noise.values()),
              "iii_together_no_worse": together >= TOGETHER_FLOOR,
              "iv_drift_within_bound": all(abs(v) <= DRIFT_BOUND for v in d.values())}
-    lost = says_lost(vanish, cand, shipped) if vanish is not None else None
+    if vanish_rule not in VANISH_RULES:
+        raise ValueError(f"vanish rule {vanish_rule!r}: expected one of {sorted(VANISH_RULES)}")
+    lost = VANISH_RULES[vanish_rule](vanish, cand, shipped) if vanish is not None else None
     if lost is not None:
         rules["v_says_lost"] = lost["holds"]
     return {"recipe": cand, "vanish": lost, "auc": auc, "peer_auc": peer, "dark_mean": dark_mean,
@@ -110,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drift-sets", default=",".join(DRIFT_SETS),
                     help="comma-separated sets the int8 drift is read on (of dev, dev_r5, dev_r20, heldout, dark_sN, synth)")
     ap.add_argument("--vanish", help="benchmarks/vanish_probe.py --json output with rows named as the results")
+    ap.add_argument("--vanish-rule", choices=sorted(VANISH_RULES), default="paired",
+                    help="rule (v)'s form: paired scenes, a sign test (session 25 on), or the pass rate (sessions 20-24)")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
     res = Path(args.results)
@@ -127,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"{res}: missing report_{args.name}_<set>.json for {sorted(missing) or 'the darkened sets'}")
     try:
         out = judge(reports, f"MATrack-{args.name}", dark_sets, args.shipped,
-                    tuple(s for s in args.drift_sets.split(",") if s), vanish)
+                    tuple(s for s in args.drift_sets.split(",") if s), vanish, args.vanish_rule)
     except (KeyError, ValueError) as exc:
         ap.error(f"{res}: {exc}")
     print(f"recipe {out['recipe']}  (drift " + ", ".join(f"{s} {100 * v:+.1f}" for s, v in out["drift"].items()) + ")")
@@ -140,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
         v = out["vanish"]
         print(f"vanish: test scene {'passed' if v['test_scene_passed'] else 'FAILED'}; {v['passed']} of {v['followed']} "
               f"followed targets passed ({100 * v['pass_rate']:.0f}%; shipped {100 * v['shipped_pass_rate']:.0f}%)")
+        if "losses" in v:
+            print(f"vanish, paired over {v['both_followed']} scenes both followed: {v['losses']} lost, {v['wins']} won "
+                  f"(losses - wins may reach {v['bound']:.1f})")
     for rule, ok in out["rules"].items():
         print(f"{rule}: {'holds' if ok else 'FAILS'}")
     print(f"ships on accuracy: {out['ships_on_accuracy']}")

@@ -525,8 +525,13 @@ def test_fps_machine_record_names_the_isa_flags_speed_depends_on(monkeypatch, fl
     assert rec["isa"] == isa and rec["cpu"] == "CPU X"
 
 
-def _vanish_row(test_scene, passed, followed=30):
-    return {"test_scene_passed": test_scene,
+def _vanish_row(test_scene, passed, followed=30, fails_at=()):
+    """A probe row: the test scene, then 40 scenes (seeds 0-39) of which the first ``followed`` were followed;
+    of those, ``passed`` pass, failing the others at the front unless ``fails_at`` names the failed seeds."""
+    fails = set(fails_at) if fails_at else set(range(followed - passed))
+    trials = [{"seed": -1, "followed": True, "passed": test_scene}]
+    trials += [{"seed": i, "followed": i < followed, "passed": i < followed and i not in fails} for i in range(40)]
+    return {"test_scene_passed": test_scene, "trials": trials,
             "more_scenes": {"passed": passed, "followed": followed, "pass_rate": passed / followed, "trials": 40}}
 
 
@@ -541,13 +546,36 @@ def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
     judge = _load_script("ship_check").judge
     vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 24)}
     out = judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
-                vanish=vanish)
+                vanish=vanish, vanish_rule="rate")
     assert out["rules"]["v_says_lost"] is holds and out["ships_on_accuracy"] is holds
     assert "v_says_lost" not in judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c",
                                       ["dark_s0", "dark_s1", "dark_s2"])["rules"]  # no probe: rules (i)-(iv)
     with pytest.raises(ValueError, match=r"rows \['MATrack-c-int8'\] missing"):
         judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
               vanish={"MATrack-edge-d3b-int8": _vanish_row(True, 24)})
+
+
+# the shipped row fails seeds 0-5 of the 30 it followed (24 pass); the candidate's rows fail the seeds named
+@pytest.mark.parametrize("cand, losses, wins, holds", [
+    (_vanish_row(True, 24), 0, 0, True),                                    # the same scenes fail
+    (_vanish_row(True, 20, fails_at=range(10)), 4, 0, True),                # 4 lost: 4 <= 2 * sqrt(4)
+    (_vanish_row(True, 19, fails_at=range(11)), 5, 0, False),               # 5 lost: 5 > 2 * sqrt(5)
+    (_vanish_row(True, 22, fails_at=range(20, 28)), 8, 6, True),            # 8 lost, 6 won: net 2 <= 7.5
+    (_vanish_row(True, 26, fails_at=range(6, 10)), 4, 6, True),             # more won than lost
+    (_vanish_row(False, 30, fails_at=[]), 0, 6, False),                     # the CI's scene fails
+    (_vanish_row(True, 14, followed=20, fails_at=range(14, 20)), 6, 6, True),  # scenes 20-29 not followed: unpaired
+])
+def test_ship_check_rule_v_paired_form_is_a_sign_test_over_seeds(cand, losses, wins, holds):
+    module = _load_script("ship_check")
+    vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 24)}
+    out = module.judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+                       vanish=vanish)  # paired is the default form
+    v = out["vanish"]
+    assert (v["losses"], v["wins"]) == (losses, wins)
+    assert out["rules"]["v_says_lost"] is holds and out["ships_on_accuracy"] is holds
+    with pytest.raises(ValueError, match="vanish rule 'ratio'"):
+        module.judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+                     vanish=vanish, vanish_rule="ratio")
 
 
 def test_vanish_probe_writes_named_rows_and_exits_on_the_test_scene(micro_export, tmp_path):
