@@ -37,7 +37,8 @@ until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_
 #     checkpoints/edge_d2n.pt is the shipped step-49,350 compact (session 21); the config resumes the line from the
 #     stage after it (session 22: the template-floor branch was judged and not shipped; session 23: the main-line
 #     stage to 51,000 was judged and not shipped, its compact checkpoints/edge_d2n_s23.pt; the config now runs the
-#     decoy-negative branch from it, README deviation 27).
+#     decoy-negative branch from it, README deviation 27; sessions 24-25 judged its stages and shipped none:
+#     checkpoints/edge_d2n_s23b.pt, _s24.pt, _s25.pt; the config resumes the latest, with more target-absent crops).
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
