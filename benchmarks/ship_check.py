@@ -80,9 +80,8 @@ def vanish_pairs(cand_row: dict, shipped_row: dict) -> dict:
             if t["seed"] in shipped and t["followed"] and shipped[t["seed"]]["followed"]]
     losses = sum(s["passed"] and not c["passed"] for c, s in both)
     wins = sum(c["passed"] and not s["passed"] for c, s in both)
-    return {"both_followed": len(both), "losses": losses, "wins": wins,
-            "bound": SE_FACTOR * (losses + wins) ** 0.5,
-            "within": losses - wins <= SE_FACTOR * (losses + wins) ** 0.5}
+    bound = SE_FACTOR * (losses + wins) ** 0.5
+    return {"both_followed": len(both), "losses": losses, "wins": wins, "bound": bound, "within": losses - wins <= bound}
 
 
 def says_lost_paired(vanish: dict[str, dict], cand: str, shipped: str) -> dict:
@@ -104,6 +103,8 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     floor on the mean over ``dark_sets``, as the rules since session 11 write it (session 10's one darkened
     copy was also checked alone as the first dark set; with several seeds that singled out whichever seed
     came first)."""
+    if vanish_rule not in VANISH_RULES:
+        raise ValueError(f"vanish rule {vanish_rule!r}: expected one of {sorted(VANISH_RULES)}")
     unknown = [s for s in drift_sets if s not in reports]
     if unknown or not drift_sets:
         raise ValueError(f"drift sets {list(drift_sets)}: expected some of {sorted(reports)}")
@@ -124,8 +125,6 @@ def judge(reports: dict[str, dict], fp32: str, dark_sets: list[str], shipped: st
     rules = {"i_floors": all(floors.values()), "ii_no_set_worse_beyond_noise": all(beyond_noise.values()),
              "iii_together_no_worse": together >= TOGETHER_FLOOR,
              "iv_drift_within_bound": all(abs(v) <= DRIFT_BOUND for v in d.values())}
-    if vanish_rule not in VANISH_RULES:
-        raise ValueError(f"vanish rule {vanish_rule!r}: expected one of {sorted(VANISH_RULES)}")
     lost = VANISH_RULES[vanish_rule](vanish, cand, shipped) if vanish is not None else None
     if lost is not None:
         rules["v_says_lost"] = lost["holds"]

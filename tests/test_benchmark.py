@@ -525,14 +525,16 @@ def test_fps_machine_record_names_the_isa_flags_speed_depends_on(monkeypatch, fl
     assert rec["isa"] == isa and rec["cpu"] == "CPU X"
 
 
-def _vanish_row(test_scene, passed, followed=30, fails_at=()):
+def _vanish_row(test_scene, passed=None, followed=30, fails_at=None):
     """A probe row: the test scene, then 40 scenes (seeds 0-39) of which the first ``followed`` were followed;
-    of those, ``passed`` pass, failing the others at the front unless ``fails_at`` names the failed seeds."""
-    fails = set(fails_at) if fails_at else set(range(followed - passed))
+    of those, ``passed`` pass (the failed ones at the front), or every one but the seeds ``fails_at`` names.
+    The summary is counted from the trials, as vanish_probe.py counts it."""
+    fails = set(range(followed - passed)) if fails_at is None else set(fails_at)
     trials = [{"seed": -1, "followed": True, "passed": test_scene}]
     trials += [{"seed": i, "followed": i < followed, "passed": i < followed and i not in fails} for i in range(40)]
+    n_passed = sum(t["passed"] for t in trials[1:])
     return {"test_scene_passed": test_scene, "trials": trials,
-            "more_scenes": {"passed": passed, "followed": followed, "pass_rate": passed / followed, "trials": 40}}
+            "more_scenes": {"passed": n_passed, "followed": followed, "pass_rate": n_passed / followed, "trials": 40}}
 
 
 @pytest.mark.parametrize("cand, holds", [
@@ -557,13 +559,13 @@ def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
 
 # the shipped row fails seeds 0-5 of the 30 it followed (24 pass); the candidate's rows fail the seeds named
 @pytest.mark.parametrize("cand, losses, wins, holds", [
-    (_vanish_row(True, 24), 0, 0, True),                                    # the same scenes fail
-    (_vanish_row(True, 20, fails_at=range(10)), 4, 0, True),                # 4 lost: 4 <= 2 * sqrt(4)
-    (_vanish_row(True, 19, fails_at=range(11)), 5, 0, False),               # 5 lost: 5 > 2 * sqrt(5)
-    (_vanish_row(True, 22, fails_at=range(20, 28)), 8, 6, True),            # 8 lost, 6 won: net 2 <= 7.5
-    (_vanish_row(True, 26, fails_at=range(6, 10)), 4, 6, True),             # more won than lost
-    (_vanish_row(False, 30, fails_at=[]), 0, 6, False),                     # the CI's scene fails
-    (_vanish_row(True, 14, followed=20, fails_at=range(14, 20)), 6, 6, True),  # scenes 20-29 not followed: unpaired
+    (_vanish_row(True, 24), 0, 0, True),                               # the same scenes fail
+    (_vanish_row(True, fails_at=range(10)), 4, 0, True),               # 4 lost: 4 <= 2 * sqrt(4)
+    (_vanish_row(True, fails_at=range(11)), 5, 0, False),              # 5 lost: 5 > 2 * sqrt(5)
+    (_vanish_row(True, fails_at=range(20, 28)), 8, 6, True),           # 8 lost, 6 won: net 2 <= 7.5
+    (_vanish_row(True, fails_at=range(6, 10)), 4, 6, True),            # more won than lost
+    (_vanish_row(False, fails_at=[]), 0, 6, False),                    # the CI's scene fails
+    (_vanish_row(True, followed=20, fails_at=range(14, 20)), 6, 6, True),  # scenes 20-29 not followed: unpaired
 ])
 def test_ship_check_rule_v_paired_form_is_a_sign_test_over_seeds(cand, losses, wins, holds):
     module = _load_script("ship_check")
@@ -573,9 +575,13 @@ def test_ship_check_rule_v_paired_form_is_a_sign_test_over_seeds(cand, losses, w
     v = out["vanish"]
     assert (v["losses"], v["wins"]) == (losses, wins)
     assert out["rules"]["v_says_lost"] is holds and out["ships_on_accuracy"] is holds
-    with pytest.raises(ValueError, match="vanish rule 'ratio'"):
-        module.judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
-                     vanish=vanish, vanish_rule="ratio")
+
+
+def test_ship_check_refuses_an_unknown_vanish_rule():
+    judge = _load_script("ship_check").judge
+    with pytest.raises(ValueError, match=r"vanish rule 'ratio': expected one of \['paired', 'rate'\]"):
+        judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
+              vanish_rule="ratio")
 
 
 def test_vanish_probe_writes_named_rows_and_exits_on_the_test_scene(micro_export, tmp_path):
