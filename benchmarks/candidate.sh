@@ -27,6 +27,9 @@
 # Last, benchmarks/vanish_probe.py runs the shipped-model test's vanish scene (tests/test_packaging.py) and 40
 # more on every file and the shipped one, for ship_check.py's rule (v) (session 20); VANISH_RULE (default paired,
 # session 25's sign test over scenes matched by seed; rate, sessions 20-24's pass-rate ratchet) picks its form.
+# With HELDOUT, last, the chosen file, its fp32 file and the shipped int8 file are tracked on HELDOUT with 5
+# restarts (RESULTS/heldout_r5_NAME.txt) and benchmarks/hidden_targets.py reads the chosen file on
+# data/synth_night_val2 (RESULTS/hidden_targets_NAME.txt): issue 9's held-out floor, for the notes only.
 # Evaluation runs 2 worker processes of 1 onnxruntime thread each: the AUCs are then deterministic,
 # whatever else the machine is doing (only the FPS column depends on the load). bash reads a script as it
 # runs: copy this file before running it if you may edit it meanwhile.
@@ -146,3 +149,17 @@ python benchmarks/vanish_probe.py "${paths[@]}" models/matrack_edge.int8.onnx --
   --json "$RES/vanish_$name.json" | tee -a "$RES/table_$name.txt" || true  # a failed scene is read by ship_check
 python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "$drift_sets" \
   --vanish "$RES/vanish_$name.json" --vanish-rule "${VANISH_RULE:-paired}" --json "$RES/ship_check_$name.json"
+# issue 9's held-out floor, read for the notes only (sessions 23-26 ran this by hand): with HELDOUT, the
+# candidate's fp32 file, the chosen recipe's file and the shipped int8 file with 5 restarts; then how often the
+# chosen file says "ok" while the target is hidden (data/synth_night_val2, benchmarks/hidden_targets.py)
+[ -n "$heldout" ] || exit 0
+chosen=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['recipe'])" "$RES/ship_check_$name.json")
+for i in "${!files[@]}"; do [ "${files[$i]}" = "$chosen" ] && chosen_path=${paths[$i]}; done
+for spec in "${paths[0]} ${files[0]}" "$chosen_path $chosen" "models/matrack_edge.int8.onnx $shipped"; do
+  set -- $spec
+  matrack-rt eval --dataset synthetic --root "$heldout" --results "$RES/heldout" --restarts 5 --tracker matrack \
+    --model $1 --name $2 --workers 2 --quiet
+done
+matrack-rt report "$RES/heldout" --dataset synthetic --root "$heldout" --restarts 5 --trackers ${files[0]} $chosen \
+  $shipped --against $shipped | tee "$RES/heldout_r5_$name.txt"
+python benchmarks/hidden_targets.py data/synth_night_val2 $chosen_path | tail -2 | tee "$RES/hidden_targets_$name.txt"
