@@ -149,9 +149,7 @@ python benchmarks/vanish_probe.py "${paths[@]}" models/matrack_edge.int8.onnx --
   --json "$RES/vanish_$name.json" | tee -a "$RES/table_$name.txt" || true  # a failed scene is read by ship_check
 python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "$drift_sets" \
   --vanish "$RES/vanish_$name.json" --vanish-rule "${VANISH_RULE:-paired}" --json "$RES/ship_check_$name.json"
-# issue 9's held-out floor, read for the notes only (sessions 23-26 ran this by hand): with HELDOUT, the
-# candidate's fp32 file, the chosen recipe's file and the shipped int8 file with 5 restarts; then how often the
-# chosen file says "ok" while the target is hidden (data/synth_night_val2, benchmarks/hidden_targets.py)
+# issue 9's held-out read (see the header; sessions 23-26 ran it by hand)
 [ -n "$heldout" ] || exit 0
 chosen=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['recipe'])" "$RES/ship_check_$name.json")
 for i in "${!files[@]}"; do [ "${files[$i]}" = "$chosen" ] && chosen_path=${paths[$i]}; done
