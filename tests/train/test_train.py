@@ -1,7 +1,9 @@
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -253,6 +255,51 @@ def test_time_budget_stops_with_a_checkpoint_and_the_next_run_resumes(tmp_path):
     assert read_checkpoint(tmp_path / "last.pt")["step"] > first
     steps = [r["step"] for r in read_log(tmp_path) if r["stage"] == 1]
     assert steps == sorted(steps) and steps[-1] > first
+
+
+TINY_TOML = """
+name = "smoke"
+model = "edge_patch"
+model_overrides = {{ search_size = 64, template_size = 32, embed_dim = 32, depth = 2, num_heads = 2, mhb_heads = 2, aktg_hidden = 8, head_channels = [16, 8, 8, 8], ntc_dim = 16 }}
+out_dir = "{out}"
+steps = 10000
+batch_size = 8
+num_workers = 1
+log_every = 1
+checkpoint_every = 1000
+threads = 1
+[[sources]]
+kind = "synthetic"
+weight = 1.0
+options = {{ width = 160, height = 120 }}
+[ntc]
+steps = 0
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stop_signal_ends_the_run_with_a_checkpoint_at_the_step_reached(tmp_path, signum):
+    # a DataLoader worker (num_workers = 1) gets the signal too, as from a terminal's Ctrl-C or pkill -f
+    out = tmp_path / "run"
+    (tmp_path / "tiny.toml").write_text(TINY_TOML.format(out=out.as_posix()))
+    proc = subprocess.Popen([sys.executable, "-m", "matrack_rt.train", str(tmp_path / "tiny.toml")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not ((out / "log.jsonl").is_file() and len(read_log(out)) >= 3):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
+            time.sleep(0.2)
+        os.killpg(proc.pid, signum)  # the whole group: the main process and its worker
+        output = proc.communicate(timeout=120)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, output
+    assert "stopping after this step with a checkpoint" in output
+    ck = read_checkpoint(out / "last.pt")  # checkpoint_every = 1000: only the stop wrote it
+    logged = [r["step"] for r in read_log(out) if r["stage"] == 1]
+    assert ck["stage"] == 1 and ck["step"] == logged[-1] and 3 <= ck["step"] < 10_000
+    assert not (out / "final.pt").exists()
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "configs").glob("*.toml")),

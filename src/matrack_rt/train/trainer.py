@@ -12,6 +12,8 @@ import dataclasses
 import json
 import math
 import os
+import signal
+import threading
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -228,7 +230,7 @@ def _loader(cfg: TrainConfig, mcfg, jitter: JitterConfig, batch: int, rank: int,
     sampler = ShardedSampler(batch, rank, world, start)
     kw = {"num_workers": cfg.num_workers}
     if cfg.num_workers:
-        kw.update(persistent_workers=True, prefetch_factor=4)
+        kw.update(persistent_workers=True, prefetch_factor=4, worker_init_fn=_ignore_stop_signals)
     return iter(torch.utils.data.DataLoader(ds, batch_size=batch, sampler=sampler, **kw))
 
 
@@ -262,9 +264,52 @@ def stage1_loss(out: dict, batch: dict, cfg: TrainConfig, world: int = 1) -> tup
     return loss, {"ce": ce.item(), "siou": siou.item(), "l1": l1.item(), **parts, "iou": iou.item()}
 
 
-def _out_of_time(deadline: float, world: int, device: torch.device | None = None) -> bool:
-    """True once the wall-clock budget is spent (rank 0 decides, so all ranks stop together)."""
-    flag = torch.tensor(float(time.time() >= deadline), device=device)
+class StopRequest:
+    """Ctrl-C (SIGINT) or SIGTERM during training: the run ends after the step in progress as a spent
+    budget ends it (``last.pt`` written, the next run resumes) instead of dying mid-step with up to
+    ``checkpoint_every`` steps lost; a second signal interrupts at once. Handlers can only be set from
+    the main thread, so elsewhere (a run started from a worker thread) signals act as before."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._previous: dict = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping at once")
+        self.signal = signum
+        print(f"{signal.Signals(signum).name}: stopping after this step with a checkpoint "
+              "(send it again to stop at once)", flush=True)
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
+
+
+def _ignore_stop_signals(worker_id: int) -> None:
+    """DataLoader workers leave SIGINT/SIGTERM to the main process (a terminal's Ctrl-C or ``pkill -f``
+    reaches them too): a worker killed mid-step would fail the step the main process is finishing."""
+    for s in StopRequest.SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+
+
+def _out_of_time(deadline: float, world: int, device: torch.device | None = None,
+                 stop: StopRequest | None = None) -> bool:
+    """True once the wall-clock budget is spent or a stop was asked for (rank 0 decides, so all ranks
+    stop together)."""
+    flag = torch.tensor(float(time.time() >= deadline or (stop is not None and stop.requested)), device=device)
     if world > 1:
         dist.broadcast(flag, 0)
     return bool(flag.item())
@@ -303,7 +348,12 @@ def train(cfg: TrainConfig, max_steps: int | None = None) -> Path:
 
 
 def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, MATrack]:
-    """:func:`train`, also returning this rank's model."""
+    """:func:`train`, also returning this rank's model; SIGINT/SIGTERM stop it cleanly (:class:`StopRequest`)."""
+    with StopRequest() as stop:
+        return _run_training(cfg, max_steps, stop)
+
+
+def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) -> tuple[Path, MATrack]:
     rank, world = _dist_setup()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -379,7 +429,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
         t0, done0 = time.time(), done
-        while step < cfg.steps and done < budget and not _out_of_time(deadline, world, device):
+        while step < cfg.steps and done < budget and not _out_of_time(deadline, world, device, stop):
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor,
                         warm_from)
             for g in opt.param_groups:
@@ -428,7 +478,7 @@ def run_training(cfg: TrainConfig, max_steps: int | None = None) -> tuple[Path, 
         jit = dataclasses.replace(cfg.jitter, negative_probability=nc.negative_probability)
         batches = _loader(cfg, mcfg, jit, nc.batch_size, rank, world, step, cfg.seed + 7919)
         t0, done0 = time.time(), done
-        while step < nc.steps and done < budget and not _out_of_time(deadline, world, device):
+        while step < nc.steps and done < budget and not _out_of_time(deadline, world, device, stop):
             batch = on_device(next(batches))
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = model.predict(batch["template_static"], batch["template_dynamic"], batch["search"])
