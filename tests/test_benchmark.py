@@ -501,13 +501,16 @@ def test_search_region_widens_the_trackers_region(micro_export, widen):
     np.testing.assert_allclose(centre(wide), [50.0, 38.0], atol=1e-6)
 
 
-@pytest.mark.parametrize("recipes, message", [
-    ("int8 int8gates int8fast", "unknown recipe 'int8fast' in RECIPES"),  # refused before any file is read
-    ("int8 int8pc", "data/dev_night is missing"),                         # known recipes: on to the data check
+@pytest.mark.parametrize("env, message", [
+    ({"RECIPES": "int8 int8gates int8fast"}, "unknown recipe 'int8fast' in RECIPES"),  # refused before any file is read
+    ({"RECIPES": "int8 int8pc"}, "data/dev_night is missing"),                         # known recipes: on to the data check
+    ({"LOST_SEARCHES": "1.5:3:10,1.5:3:3"}, "must include the hold-still arm 1:1:0"),  # session 28's judge stopped there
+    ({"LOST_SEARCHES": "1.5:3:10,1:1:0"}, "data/dev_night is missing"),
+    ({"LOST_SEARCHES": "1:1:0:0.3:10"}, "must include the hold-still arm 1:1:0"),      # an arm that begins 1:1:0 is not it
 ])
-def test_candidate_script_checks_its_recipes_first(tmp_path, recipes, message):
+def test_candidate_script_checks_its_arguments_first(tmp_path, env, message):
     run = subprocess.run(["bash", str(ROOT / "benchmarks" / "candidate.sh"), "ckpt.pt", "x"], cwd=tmp_path,
-                         env={"PATH": "/usr/bin:/bin", "RECIPES": recipes}, capture_output=True, text=True)
+                         env={"PATH": "/usr/bin:/bin", **env}, capture_output=True, text=True)
     assert run.returncode == 2 and message in run.stderr
     assert not any(tmp_path.iterdir())  # nothing written
 
