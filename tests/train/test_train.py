@@ -194,6 +194,42 @@ def test_compact_checkpoint_resumes_in_a_new_folder(tmp_path):
     assert [r["lr"] for r in log] == pytest.approx([1e-3 / 4, 2e-3 / 4])
 
 
+def test_average_of_checkpoints_is_the_mean_of_their_weights_and_resumes(tmp_path):
+    from matrack_rt.train.trainer import average_checkpoints
+
+    for name, seed in (("a", 1), ("b", 2)):
+        train(tiny_config(tmp_path / name, steps=20, ntc={"steps": 0}, seed=seed), max_steps=10)
+    a, b = (read_checkpoint(tmp_path / n / "last.pt")["state_dict"] for n in "ab")
+    out = average_checkpoints([tmp_path / "a" / "last.pt", tmp_path / "b" / "last.pt"], tmp_path / "avg.pt")
+    ck = read_checkpoint(out)
+    assert ck["stage"] == 1 and ck["step"] == 10 and "optimizer" not in ck
+    moved = [k for k, v in a.items() if v.is_floating_point() and not torch.equal(v, b[k])]
+    assert len(moved) > 10  # two seeds: different weights, so the mean is neither
+    for k in moved:
+        torch.testing.assert_close(ck["state_dict"][k].float(), (a[k] + b[k]) / 2, atol=2e-3, rtol=1e-3)
+    load_checkpoint(out)  # a model loads it strictly
+    cfg = tiny_config(tmp_path / "c", steps=12, ntc={"steps": 0}, resume_from=str(out))
+    train(cfg)
+    assert [r["step"] for r in read_log(tmp_path / "c")] == [11, 12]
+
+
+@pytest.mark.parametrize("other, message", [
+    ({"embed_dim": 48}, "configuration differs .* in \\['embed_dim'\\]"),
+    (None, "at least two checkpoints"),
+])
+def test_average_refuses_checkpoints_of_different_models(tmp_path, other, message):
+    from matrack_rt.train.trainer import average_checkpoints
+
+    train(tiny_config(tmp_path / "a", steps=2, ntc={"steps": 0}))
+    sources = [tmp_path / "a" / "final.pt"]
+    if other is not None:
+        train(tiny_config(tmp_path / "b", steps=2, ntc={"steps": 0}, model_overrides={**TINY_MODEL, **other}))
+        sources.append(tmp_path / "b" / "final.pt")
+    with pytest.raises(ConfigError, match=message):
+        average_checkpoints(sources, tmp_path / "avg.pt")
+    assert not (tmp_path / "avg.pt").exists()
+
+
 @pytest.mark.parametrize("step, warm_from, expected", [
     (0, 0, 0.25), (3, 0, 1.0), (10, 0, 1.0),          # fresh run: warm-up over the first 4 steps
     (10, 10, 0.25), (12, 10, 0.75), (14, 10, 1.0),    # resumed without optimizer state at step 10

@@ -4,11 +4,13 @@
 (fp16 weights, stage and step), for ``resume_from`` in a later run; ``--depth N`` keeps only the first
 N O-ViT blocks (a start for fine-tuning a shallower model); ``--mlp-hidden N`` and ``--head-channels
 A,B,C,D`` prune the MLPs and the head to those widths (a start for fine-tuning a narrower one).
+``python -m matrack_rt.train --average SRC SRC [...] --out DST`` writes the uniform average of the weights of
+checkpoints of one model, as a compact.
 """
 
 import argparse
 
-from .trainer import TrainConfig, compact_checkpoint, train
+from .trainer import TrainConfig, average_checkpoints, compact_checkpoint, train
 
 
 def _channels(text: str) -> tuple[int, ...]:
@@ -26,6 +28,8 @@ def main(argv=None) -> None:
     ap.add_argument("config", nargs="?", help="training config (TOML)")
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (resumable)")
     ap.add_argument("--compact", nargs=2, metavar=("SRC", "DST"), help="write a compact resumable checkpoint")
+    ap.add_argument("--average", nargs="+", metavar="SRC", help="average these checkpoints' weights into --out")
+    ap.add_argument("--out", help="with --average: the compact checkpoint to write")
     ap.add_argument("--depth", type=int, help="with --compact: keep only the first N O-ViT blocks")
     ap.add_argument("--mlp-hidden", type=int, help="with --compact: narrow every block's MLP to N hidden units")
     ap.add_argument("--head-channels", type=_channels, help="with --compact: narrow the head's branches to A,B,C,D")
@@ -33,7 +37,11 @@ def main(argv=None) -> None:
     shaping = {"depth": args.depth, "mlp_hidden": args.mlp_hidden, "head_channels": args.head_channels}
     if any(v is not None for v in shaping.values()) and not args.compact:
         ap.error("--depth, --mlp-hidden and --head-channels go with --compact SRC DST")
-    if args.compact:
+    if args.average is not None and (not args.out or args.compact):
+        ap.error("--average SRC SRC [...] needs --out DST (and no --compact)")
+    if args.average is not None:
+        print(average_checkpoints(args.average, args.out))
+    elif args.compact:
         print(compact_checkpoint(*args.compact, **shaping))
     elif args.config:
         print(train(TrainConfig.load(args.config), max_steps=args.max_steps))

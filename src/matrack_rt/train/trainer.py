@@ -198,18 +198,50 @@ def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = Non
         MATrack(MATrackConfig.from_dict(config)).load_state_dict(keep, strict=True)
     except (RuntimeError, ValueError) as exc:
         raise ConfigError(f"{src}: the compacted weights do not fit their configuration: {exc}") from exc
-    state = {k: (v.half() if v.is_floating_point() else v) for k, v in keep.items()}
-    stage, step = ckpt.get("stage", 1), ckpt.get("step", 0)
+    return _write_compact(dst, config, keep, *_resume_point(ckpt))
+
+
+def _resume_point(ckpt: dict) -> tuple[int, int]:
+    """(stage, step) a checkpoint resumes at. A finished run (final.pt) resumes as more stage-1 steps from
+    where stage 1 ended (raise `steps` in the config; the lr schedule follows the new total), then the NTC."""
     if "stage" not in ckpt and "train_config" in ckpt:
-        # A finished run (final.pt): resuming it means more stage-1 steps from where stage 1 ended
-        # (raise `steps` in the config; the lr schedule follows the new total), then the NTC again.
-        stage, step = 1, int(ckpt.get("stage1_steps", json.loads(ckpt["train_config"]).get("steps", 0)))
+        return 1, int(ckpt.get("stage1_steps", json.loads(ckpt["train_config"]).get("steps", 0)))
+    return ckpt.get("stage", 1), ckpt.get("step", 0)
+
+
+def _write_compact(dst: str | Path, config: dict, state: dict, stage: int, step: int) -> Path:
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(dst.name + ".tmp")
     torch.save({"config": config, "state_dict": state, "stage": stage, "step": step}, tmp)
-    tmp.replace(dst)
+    tmp.replace(dst)  # atomic, as save_checkpoint
     return dst
+
+
+def average_checkpoints(sources: list[str | Path], dst: str | Path) -> Path:
+    """The uniform average of the weights of checkpoints of one model (a compact, resumable like
+    :func:`compact_checkpoint`'s): tail averaging along one training run, or a "soup" of runs from one
+    start, which often generalizes better than either end (SWA; Wortsman et al., model soups). Every
+    source must have the same configuration and tensors; integer buffers (BatchNorm's batch count) come
+    from the last source, and so does the resume point."""
+    if len(sources) < 2:
+        raise ConfigError(f"averaging needs at least two checkpoints, got {len(sources)}")
+    ckpts = [read_checkpoint(src) for src in sources]
+    first = ckpts[0]
+    for src, ck in zip(sources[1:], ckpts[1:]):
+        if ck["config"] != first["config"]:
+            diff = sorted(k for k in set(ck["config"]) | set(first["config"])
+                          if ck["config"].get(k) != first["config"].get(k))
+            raise ConfigError(f"{src}: configuration differs from {sources[0]}'s in {diff}; only checkpoints of one "
+                              "model can be averaged")
+        if ck["state_dict"].keys() != first["state_dict"].keys():
+            raise ConfigError(f"{src}: its tensors differ from {sources[0]}'s; only checkpoints of one model can be averaged")
+    last = ckpts[-1]["state_dict"]
+    state = {k: (torch.stack([ck["state_dict"][k].float() for ck in ckpts]).mean(0) if v.is_floating_point() else v)
+             for k, v in last.items()}
+    MATrack(MATrackConfig.from_dict(first["config"])).load_state_dict(state, strict=True)
+    return _write_compact(dst, dict(first["config"]), state, *_resume_point(ckpts[-1]))
 
 
 def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float,
