@@ -305,17 +305,17 @@ class StopRequest:
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
-        self.signal: int | None = None
+        self.received: int | None = None  # the first stop signal's number
         self._previous: dict = {}
 
     @property
     def requested(self) -> bool:
-        return self.signal is not None
+        return self.received is not None
 
     def _handle(self, signum, frame) -> None:
         if self.requested:
             raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping at once")
-        self.signal = signum
+        self.received = signum
         print(f"{signal.Signals(signum).name}: stopping after this step with a checkpoint "
               "(send it again to stop at once)", flush=True)
 
@@ -337,11 +337,10 @@ def _ignore_stop_signals(worker_id: int) -> None:
         signal.signal(s, signal.SIG_IGN)
 
 
-def _out_of_time(deadline: float, world: int, device: torch.device | None = None,
-                 stop: StopRequest | None = None) -> bool:
-    """True once the wall-clock budget is spent or a stop was asked for (rank 0 decides, so all ranks
+def _should_stop(deadline: float, stop: StopRequest, world: int, device: torch.device | None = None) -> bool:
+    """True once the wall-clock budget is spent or a stop signal came (rank 0 decides, so all ranks
     stop together)."""
-    flag = torch.tensor(float(time.time() >= deadline or (stop is not None and stop.requested)), device=device)
+    flag = torch.tensor(float(time.time() >= deadline or stop.requested), device=device)
     if world > 1:
         dist.broadcast(flag, 0)
     return bool(flag.item())
@@ -461,7 +460,7 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
         t0, done0 = time.time(), done
-        while step < cfg.steps and done < budget and not _out_of_time(deadline, world, device, stop):
+        while step < cfg.steps and done < budget and not _should_stop(deadline, stop, world, device):
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor,
                         warm_from)
             for g in opt.param_groups:
@@ -510,7 +509,7 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
         jit = dataclasses.replace(cfg.jitter, negative_probability=nc.negative_probability)
         batches = _loader(cfg, mcfg, jit, nc.batch_size, rank, world, step, cfg.seed + 7919)
         t0, done0 = time.time(), done
-        while step < nc.steps and done < budget and not _out_of_time(deadline, world, device, stop):
+        while step < nc.steps and done < budget and not _should_stop(deadline, stop, world, device):
             batch = on_device(next(batches))
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = model.predict(batch["template_static"], batch["template_dynamic"], batch["search"])
