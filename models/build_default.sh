@@ -34,11 +34,10 @@ until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_
 #     first two blocks, fine-tuned in stages (22,900 -> 24,600 -> 27,300 -> 29,800 -> 33,500 -> 37,000 ->
 #     40,000 -> 43,000 -> 44,000 -> 45,500 -> 46,123 -> 47,500 -> 48,446 -> 49,350, the config's comments record
 #     each; the presence term from 37,700, wide crops from 41,000, twice the target-absent crops from 45,500).
-#     checkpoints/edge_d2n.pt is the shipped step-49,350 compact (session 21); the config resumes the line from the
-#     stage after it (session 22: the template-floor branch was judged and not shipped; session 23: the main-line
-#     stage to 51,000 was judged and not shipped, its compact checkpoints/edge_d2n_s23.pt; the config now runs the
-#     decoy-negative branch from it, README deviation 27; sessions 24-25 judged its stages and shipped none:
-#     checkpoints/edge_d2n_s23b.pt, _s24.pt, _s25.pt; the config resumes the latest, with more target-absent crops).
+#     checkpoints/edge_d2n.pt is the shipped step-64,500 compact (session 30: ... -> 49,350 (session 21) ->
+#     51,000 -> 52,400 (decoy-centred negatives, README deviation 27) -> ... -> 61,100 (session 27) -> 62,800
+#     (session 28) -> 64,500; the config's comments record every stage, the judged-and-not-shipped ones too, whose
+#     compacts are checkpoints/edge_d2n_sNN*.pt); the config resumes the line from it.
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
@@ -64,9 +63,11 @@ LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1.5:3:10:0
   bash benchmarks/candidate.sh $ck rebuild
 mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   # step 5 times it beside the new files
 cp runs/cand_rebuild/matrack_edge.onnx runs/cand_rebuild/matrack_edge.ntc.onnx models/
-# the shipped int8 recipe (session 17): the AKTG's MatMuls in fp32, the others dynamic int8, as candidate.sh
-# wrote it above into gates/ (session 12-16's files quantized every MatMul; README deviation 24)
-cp runs/cand_rebuild/gates/matrack_edge.int8.onnx runs/cand_rebuild/gates/matrack_edge.int8.ntc.onnx models/
+# the int8 recipe benchmarks/ship_check.py chose (its order: the AKTG's MatMuls in fp32 in gates/, sessions 17-29's
+# files, then every MatMul dynamic int8 in ., session 30's file: the first whose drift is within 1; deviation 24)
+chosen=$(python -c "import json; print(json.load(open('results/candidates/ship_check_rebuild.json'))['recipe'])")
+case $chosen in *-int8gates) q=gates;; *-int8) q=.;; *) echo "ship_check chose $chosen: no int8 recipe"; exit 3;; esac
+cp runs/cand_rebuild/$q/matrack_edge.int8.onnx runs/cand_rebuild/$q/matrack_edge.int8.ntc.onnx models/
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
 engines=openvino-f32  # bf16 only where this CPU runs it natively (OpenVINO compiles it as f32 elsewhere)
 grep -qwE 'amx_bf16|avx512_bf16' /proc/cpuinfo && engines=openvino-bf16,openvino-f32
