@@ -28,6 +28,7 @@
 # Last, benchmarks/vanish_probe.py runs the shipped-model test's vanish scene (tests/test_packaging.py) and 40
 # more on every file and the shipped one, for ship_check.py's rule (v) (session 20); VANISH_RULE (default paired,
 # session 25's sign test over scenes matched by seed; rate, sessions 20-24's pass-rate ratchet) picks its form.
+# The chosen graph's path (the recipe ship_check.py chose) goes to RESULTS/chosen_NAME.txt.
 # With HELDOUT, last, the chosen file, its fp32 file and the shipped int8 file are tracked on HELDOUT with 5
 # restarts (RESULTS/heldout_r5_NAME.txt) and benchmarks/hidden_targets.py reads the chosen file on
 # data/synth_night_val2 (RESULTS/hidden_targets_NAME.txt): issue 9's held-out floor, for the notes only.
@@ -153,10 +154,12 @@ python benchmarks/vanish_probe.py "${paths[@]}" models/matrack_edge.int8.onnx --
   --json "$RES/vanish_$name.json" | tee -a "$RES/table_$name.txt" || true  # a failed scene is read by ship_check
 python benchmarks/ship_check.py "$RES" --name $name --shipped $shipped --drift-sets "$drift_sets" \
   --vanish "$RES/vanish_$name.json" --vanish-rule "${VANISH_RULE:-paired}" --json "$RES/ship_check_$name.json"
-# issue 9's held-out read (see the header; sessions 23-26 ran it by hand)
-[ -n "$heldout" ] || exit 0
+# the graph ship_check.py chose (its recipe's file, graph 2 beside it), for whoever copies it into models/
 chosen=$(python -c "import json, sys; print(json.load(open(sys.argv[1]))['recipe'])" "$RES/ship_check_$name.json")
 for i in "${!files[@]}"; do [ "${files[$i]}" = "$chosen" ] && chosen_path=${paths[$i]}; done
+echo "$chosen_path" > "$RES/chosen_$name.txt"
+# issue 9's held-out read (see the header; sessions 23-26 ran it by hand)
+[ -n "$heldout" ] || exit 0
 for spec in "${paths[0]} ${files[0]}" "$chosen_path $chosen" "models/matrack_edge.int8.onnx $shipped"; do
   set -- $spec
   matrack-rt eval --dataset synthetic --root "$heldout" --results "$RES/heldout" --restarts 5 --tracker matrack \

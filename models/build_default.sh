@@ -63,11 +63,11 @@ LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1.5:3:10:0
   bash benchmarks/candidate.sh $ck rebuild
 mkdir -p runs/prev_shipped && cp models/matrack_edge*.onnx runs/prev_shipped/   # step 5 times it beside the new files
 cp runs/cand_rebuild/matrack_edge.onnx runs/cand_rebuild/matrack_edge.ntc.onnx models/
-# the int8 recipe benchmarks/ship_check.py chose (its order: the AKTG's MatMuls in fp32 in gates/, sessions 17-29's
-# files, then every MatMul dynamic int8 in ., session 30's file: the first whose drift is within 1; deviation 24)
-chosen=$(python -c "import json; print(json.load(open('results/candidates/ship_check_rebuild.json'))['recipe'])")
-case $chosen in *-int8gates) q=gates;; *-int8) q=.;; *) echo "ship_check chose $chosen: no int8 recipe"; exit 3;; esac
-cp runs/cand_rebuild/$q/matrack_edge.int8.onnx runs/cand_rebuild/$q/matrack_edge.int8.ntc.onnx models/
+# the int8 graph benchmarks/ship_check.py chose, as candidate.sh recorded it (the AKTG-fp32 recipe first, sessions
+# 17-29's files, then every MatMul dynamic int8, session 30's: the first whose drift is within 1; deviation 24)
+int8=$(cat results/candidates/chosen_rebuild.txt)
+[[ $int8 == *.int8.onnx ]] || { echo "ship_check chose $int8, no int8 graph: see results/candidates/ship_check_rebuild.json"; exit 3; }
+cp "$int8" "${int8%.onnx}.ntc.onnx" models/
 # engine checks: OpenVINO's AUC against onnxruntime fp32, read by `matrack-rt calibrate --engines`
 engines=openvino-f32  # bf16 only where this CPU runs it natively (OpenVINO compiles it as f32 elsewhere)
 grep -qwE 'amx_bf16|avx512_bf16' /proc/cpuinfo && engines=openvino-bf16,openvino-f32
