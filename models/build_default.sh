@@ -37,7 +37,8 @@ until [ -f runs/edge_d3n/final.pt ]; do python -m matrack_rt.train configs/edge_
 #     checkpoints/edge_d2n.pt is the shipped step-64,500 compact (session 30: ... -> 49,350 (session 21) ->
 #     51,000 -> 52,400 (decoy-centred negatives, README deviation 27) -> ... -> 61,100 (session 27) -> 62,800
 #     (session 28) -> 64,500; the config's comments record every stage, the judged-and-not-shipped ones too, whose
-#     compacts are checkpoints/edge_d2n_sNN*.pt); the config resumes the line from it.
+#     compacts are checkpoints/edge_d2n_sNN*.pt); the config holds the last stage judged from it (session 31's,
+#     not shipped: checkpoints/edge_d2n_s31.pt), so running it repeats that stage.
 #     For the shipped files as they are, skip this step and set ck=checkpoints/edge_d2n.pt below (the
 #     compact holds the retrained NTC); from stage a instead, first `python -m matrack_rt.train --compact
 #     runs/edge_d3n/final.pt checkpoints/edge_d2n.pt --depth 2` and set the config's steps as it records
