@@ -41,7 +41,7 @@ import onnxruntime as ort
 from matrack_rt import ModelFileError, OnnxModel, Tracker, default_model_path
 from matrack_rt.geometry import crop, crop_info, decode_peak
 from matrack_rt.graph_io import ntc_path_for
-from matrack_rt.session import cpuinfo_field
+from matrack_rt.session import CPU_DISABLED_OPTIMIZERS, cpuinfo_field
 
 VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8h": ".int8h", "int8s": ".int8s", "fp16": ".fp16"}
 
@@ -362,11 +362,14 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
     return rows
 
 
-def _graph1_latency(path: Path, threads: int, level, n: int, iobinding: bool = False) -> float:
+def _graph1_latency(path: Path, threads: int, level, n: int, iobinding: bool = False,
+                    disabled: tuple[str, ...] = CPU_DISABLED_OPTIMIZERS) -> float:
+    """Graph 1's median latency (ms) in its own CPU session; ``disabled``: the onnxruntime rewrites
+    turned off (default: the runtime's choice)."""
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.graph_optimization_level = level
-    s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"], disabled_optimizers=list(disabled))
     rng = np.random.default_rng(0)
     feed = random_feeds(s, rng)
     names = [o.name for o in s.get_outputs()]
@@ -395,6 +398,14 @@ def ablations(path: Path, frames, box, threads: int, n: int) -> dict:
     out = {f"graph1_p50_ms_opt_{name}": _graph1_latency(path, threads, level, n)
            for name, level in (("all", lv.ORT_ENABLE_ALL), ("basic", lv.ORT_ENABLE_BASIC), ("disabled", lv.ORT_DISABLE_ALL))}
     out["graph1_p50_ms_iobinding"] = _graph1_latency(path, threads, lv.ORT_ENABLE_ALL, n, iobinding=True)
+    # every onnxruntime rewrite on, those the runtime turns off included (session.CPU_DISABLED_OPTIMIZERS);
+    # the two rows alternate, so a host that drifts drifts for both
+    runtime, every = [], []
+    for _ in range(5):
+        runtime.append(_graph1_latency(path, threads, lv.ORT_ENABLE_ALL, max(n // 5, 20)))
+        every.append(_graph1_latency(path, threads, lv.ORT_ENABLE_ALL, max(n // 5, 20), disabled=()))
+    out["graph1_p50_ms_runtime_rewrites"] = statistics.median(runtime)
+    out["graph1_p50_ms_every_rewrite"] = statistics.median(every)
     # Normalization in numpy instead of inside the graph: the per-frame work it would add outside
     # the session (search crop only; templates could be cached).
     om = OnnxModel(path, providers=["CPUExecutionProvider"], intra_op_threads=threads)
@@ -425,7 +436,8 @@ def profile_graph1(path: Path, threads: int, n: int, top: int = 12) -> dict:
     so.enable_profiling = True
     with tempfile.TemporaryDirectory() as tmp:
         so.profile_file_prefix = str(Path(tmp) / "g1")
-        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"],
+                                    disabled_optimizers=list(CPU_DISABLED_OPTIMIZERS))  # as the runtime runs it
         rng = np.random.default_rng(0)
         feeds = random_feeds(sess, rng)
         for _ in range(n):

@@ -1,5 +1,6 @@
 import shutil
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -249,3 +250,62 @@ def test_cpuinfo_field_reads_the_first_cpus_line(tmp_path, text, name, expected)
     path.write_text(text)
     assert cpuinfo_field(name, path) == expected
     assert cpuinfo_field(name, tmp_path / "missing") is None
+
+
+@pytest.mark.parametrize("providers, expected", [
+    (["CPUExecutionProvider"], ("SkipLayerNormFusion",)),                       # the CPU runs the graph
+    (["CUDAExecutionProvider", "CPUExecutionProvider"], ()),                   # a GPU keeps its fused kernel
+    (["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"], ()),
+    (["OpenVINOExecutionProvider", "CPUExecutionProvider"], ()),
+])
+def test_disabled_optimizers_follow_the_providers(providers, expected):
+    from matrack_rt.session import disabled_optimizers_for
+
+    assert disabled_optimizers_for(providers) == expected
+
+
+def _optimized_ops(path, tmp_path, disabled):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.optimized_model_filepath = str(tmp_path / f"opt_{len(disabled)}.onnx")
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"], disabled_optimizers=list(disabled))
+    return sess, {n.op_type for n in onnx.load(so.optimized_model_filepath).graph.node}
+
+
+def test_the_disabled_rewrite_exists_and_changes_no_output(micro_export, tmp_path, rng):
+    """onnxruntime ignores an unknown optimizer name silently: the graph must fuse with every rewrite on,
+    not with the runtime's list, and the runtime's session gives the fused session's outputs."""
+    from matrack_rt.session import CPU_DISABLED_OPTIMIZERS
+
+    _, g1 = micro_export
+    fused, ops_fused = _optimized_ops(g1, tmp_path, ())
+    _, ops_runtime = _optimized_ops(g1, tmp_path, CPU_DISABLED_OPTIMIZERS)
+    assert "SkipLayerNormalization" in ops_fused
+    assert "SkipLayerNormalization" not in ops_runtime
+    m = OnnxModel(g1, providers=["CPUExecutionProvider"])
+    t = (rng.random((1, 32, 32, 3)) * 255).astype(np.uint8)
+    feeds = {"template_tokens": encode_templates(m, t, t), "search": (rng.random((1, 64, 64, 3)) * 255).astype(np.uint8)}
+    ours = m.run_graph1(**feeds)
+    for name, ref in zip([o.name for o in fused.get_outputs()], fused.run(None, feeds)):
+        np.testing.assert_allclose(ours[name], ref, rtol=1e-4, atol=1e-5)
+
+
+def test_the_runtime_sessions_turn_the_rewrites_off(micro_export, monkeypatch):
+    import onnxruntime as ort
+
+    from matrack_rt import session as session_module
+
+    seen = []
+    real = ort.InferenceSession
+
+    def recording(path, opts=None, providers=None, **kwargs):
+        seen.append((Path(path).name, tuple(kwargs.get("disabled_optimizers") or ())))
+        return real(path, opts, providers=providers, **kwargs)
+
+    monkeypatch.setattr(session_module.ort, "InferenceSession", recording)
+    _, g1 = micro_export
+    OnnxModel(g1, providers=["CPUExecutionProvider"], intra_op_threads=1)
+    assert {name for name, _ in seen} == {g1.name, Path(ntc_path_for(str(g1))).name}  # both graphs
+    assert all(disabled == session_module.CPU_DISABLED_OPTIMIZERS for _, disabled in seen)

@@ -254,6 +254,21 @@ def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "
     return usable_physical_cores(sysfs)
 
 
+# onnxruntime graph rewrites the runtime turns off, each measured slower than what it replaces.
+# SkipLayerNormFusion merges a residual Add and the LayerNorm after it into one SkipLayerNormalization
+# node; on graph 1 that node took 105 us against ~35 us for the Add and LayerNorm it replaced (per-node
+# profile, 1 thread, AVX2 AMD EPYC, session 32) and graph 1 ran 1.04-1.06x faster without it (same
+# outputs within 1.5e-6). `benchmarks/fps.py --ablations` measures it again beside the runtime's choice.
+# CPU sessions only: on a GPU provider the fused kernel is the fast one.
+CPU_DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
+
+
+def disabled_optimizers_for(providers: list[str]) -> tuple[str, ...]:
+    """The rewrites to turn off for a session on ``providers``: ``CPU_DISABLED_OPTIMIZERS`` when the CPU
+    runs the graph (it is the only provider), none when a GPU or other accelerator provider comes first."""
+    return CPU_DISABLED_OPTIMIZERS if list(providers) == ["CPUExecutionProvider"] else ()
+
+
 def _session(path: Path, providers: list[str], threads: int, spin: bool = True) -> ort.InferenceSession:
     if not path.is_file():
         raise ModelFileError(f"model file not found: {path}")
@@ -266,7 +281,8 @@ def _session(path: Path, providers: list[str], threads: int, spin: bool = True) 
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
     try:
-        return ort.InferenceSession(str(path), opts, providers=providers)
+        return ort.InferenceSession(str(path), opts, providers=providers,
+                                    disabled_optimizers=list(disabled_optimizers_for(providers)))
     except Exception as exc:  # onnxruntime raises its own (non-OSError) types for bad files
         raise ModelFileError(f"cannot load {path} as an ONNX model: {exc}") from exc
 
