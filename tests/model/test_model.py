@@ -254,3 +254,43 @@ def test_fused_eval_head_equals_three_branches():
         want = head.score(feat), torch.sigmoid(head.size(feat)), head.offset(feat)
     for g, w in zip((score, size, offset), want, strict=True):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+
+
+def _ramp_table(side, a=0.7, b=-1.3, c=0.2):
+    """(1, side*side, 2) table whose channel 0 is a*row + b*col + c and channel 1 is row*col: bilinear
+    sampling reads the first exactly at any position inside the grid."""
+    r, q = torch.meshgrid(torch.arange(side, dtype=torch.float32), torch.arange(side, dtype=torch.float32), indexing="ij")
+    return torch.stack([a * r + b * q + c, r * q], dim=-1).reshape(1, side * side, 2)
+
+
+@pytest.mark.parametrize("side, new_side, scale", [
+    (8, 7, 1.0),        # a smaller crop at the same frame scale: new tokens halfway between old ones
+    (7, 6, 1.0),        # the O-token grid of the same change
+    (8, 7, 8 / 7),      # the same field with fewer tokens: both ends move inwards
+    (8, 8, 1.0),        # nothing changes
+    (4, 6, 0.5),        # a denser grid inside the old one
+])
+def test_sample_pos_table_reads_where_the_new_tokens_fall(side, new_side, scale):
+    from matrack_rt.model.layers import sample_pos_table
+
+    table = _ramp_table(side)
+    out = sample_pos_table(table, new_side, scale).reshape(new_side, new_side, 2)
+    u = (torch.arange(new_side, dtype=torch.float32) - (new_side - 1) / 2) * scale + (side - 1) / 2
+    want = 0.7 * u[:, None] + (-1.3) * u[None, :] + 0.2
+    torch.testing.assert_close(out[..., 0], want, rtol=0, atol=1e-5)
+    if scale == 1.0 and new_side == side - 1:  # the means of 2 x 2 neighbours
+        g = table.reshape(side, side, 2)
+        mean = (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:]) / 4
+        torch.testing.assert_close(out, mean, rtol=0, atol=1e-6)
+    if new_side == side and scale == 1.0:
+        assert torch.equal(out.reshape(1, -1, 2), table)
+
+
+@pytest.mark.parametrize("new_side, scale", [(0, 1.0), (7, 0.0), (7, -1.0)])
+def test_sample_pos_table_refuses_bad_grids(new_side, scale):
+    from matrack_rt.model.layers import sample_pos_table
+
+    with pytest.raises(ValueError, match="new_side >= 1 and scale > 0"):
+        sample_pos_table(_ramp_table(8), new_side, scale)
+    with pytest.raises(ValueError, match="not a square grid"):
+        sample_pos_table(torch.zeros(1, 10, 2), 3, 1.0)

@@ -116,3 +116,52 @@ def test_command_line_refuses_bad_shaping_options(argv, message, capsys):
     with pytest.raises(SystemExit):
         main(argv)
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("search_size, search_factor, min_side", [
+    (48, 3.0, 6),       # smaller crop, same frame scale: 64 px at 4 -> 48 px at 3
+    (48, None, 8),      # smaller crop, same field
+    (None, 5.0, 10),    # the same crop, more context
+])
+def test_compact_checkpoint_moves_to_another_search_crop(tmp_path, search_size, search_factor, min_side):
+    from matrack_rt.train.trainer import compact_checkpoint
+
+    src = tmp_path / "src.pt"
+    cfg = TINY.replace(search_min_side=8)
+    torch.manual_seed(0)
+    model = MATrack(cfg)
+    torch.save({"config": cfg.to_dict(), "state_dict": model.state_dict()}, src)
+    out = read_checkpoint(compact_checkpoint(src, tmp_path / "s.pt", search_size=search_size,
+                                             search_factor=search_factor))
+    new = MATrackConfig.from_dict(out["config"])
+    assert new.search_size == (search_size or 64) and new.search_factor == (search_factor or 4.0)
+    assert new.search_min_side == min_side  # the floor binds below the same target side
+    m = MATrack(new)
+    m.load_state_dict({k: v.float() for k, v in out["state_dict"].items()})  # strict: every weight fits
+    for key, value in model.state_dict().items():
+        if not key.startswith("pos_search"):
+            torch.testing.assert_close(out["state_dict"][key].float(), value.half().float())  # kept as it was
+    assert out["state_dict"]["pos_search"].shape[1] == new.layout.search
+
+
+def test_compact_checkpoint_refuses_a_bad_search_size(tmp_path):
+    from matrack_rt.train.trainer import compact_checkpoint
+
+    src = tmp_path / "src.pt"
+    torch.save({"config": TINY.to_dict(), "state_dict": tiny_model(0).state_dict()}, src)
+    with pytest.raises(ConfigError, match="search_size must be"):
+        compact_checkpoint(src, tmp_path / "s.pt", search_size=50)
+    assert not (tmp_path / "s.pt").exists()
+
+
+def test_a_checkpoint_moved_to_a_smaller_search_crop_fine_tunes(tmp_path):
+    """48 px at factor 3: a 3 x 3 score map (odd, the target's cell on the centre) trains and resumes."""
+    from matrack_rt.train.trainer import compact_checkpoint
+
+    train(tiny_config(tmp_path / "a", steps=4, ntc={"steps": 0}))
+    compact_checkpoint(tmp_path / "a" / "final.pt", tmp_path / "s48.pt", search_size=48, search_factor=3.0)
+    over = {**TINY_MODEL, "search_size": 48, "search_factor": 3.0}
+    train(tiny_config(tmp_path / "b", steps=6, ntc={"steps": 2}, model_overrides=over,
+                      resume_from=str(tmp_path / "s48.pt")))
+    assert [r["step"] for r in read_log(tmp_path / "b") if "step" in r][:2] == [5, 6]
+    assert MATrackConfig.from_dict(read_checkpoint(tmp_path / "b" / "final.pt")["config"]).feat_size == 3

@@ -323,3 +323,29 @@ def resample_pos_table(table: torch.Tensor, new_side: int) -> torch.Tensor:
     grid = table.reshape(1, side, side, c).permute(0, 3, 1, 2).float()
     grid = F.interpolate(grid, size=(new_side, new_side), mode="bicubic", align_corners=False)
     return grid.permute(0, 2, 3, 1).reshape(1, new_side * new_side, c)
+
+
+def sample_pos_table(table: torch.Tensor, new_side: int, scale: float) -> torch.Tensor:
+    """A (1, S*S, C) positional table read at the places a (new_side x new_side) token grid falls on
+    (1, new_side**2, C), both grids centred on the crop's centre; ``scale`` = the new grid's token step
+    in old token steps (frame px per token, new / old). Bilinear; positions beyond the old grid take
+    its edge.
+
+    For a search crop resized with the same context factor the step grows (the same field, fewer
+    tokens); for a smaller crop at the same frame scale (factor shrunk with the size) the step stays 1
+    and the new tokens sit between the old ones: 8 -> 7 tokens reads the means of 2 x 2 neighbours."""
+    n, c = table.shape[-2:]
+    side = int(round(math.sqrt(n)))
+    if side * side != n:
+        raise ValueError(f"positional table with {n} tokens is not a square grid")
+    if not isinstance(new_side, int) or new_side < 1 or not scale > 0:
+        raise ValueError(f"need new_side >= 1 and scale > 0, got {new_side!r}, {scale!r}")
+    u = (torch.arange(new_side, dtype=torch.float64) - (new_side - 1) / 2) * scale + (side - 1) / 2
+    u = u.clamp(0, side - 1)
+    lo = u.floor().long().clamp(max=side - 2) if side > 1 else torch.zeros_like(u, dtype=torch.long)
+    w = (u - lo).to(torch.float32) if side > 1 else torch.zeros(new_side)
+    hi = (lo + 1).clamp(max=side - 1)
+    grid = table.reshape(side, side, c).float()
+    rows = grid[lo] * (1 - w)[:, None, None] + grid[hi] * w[:, None, None]  # new rows, old columns
+    out = rows[:, lo] * (1 - w)[None, :, None] + rows[:, hi] * w[None, :, None]
+    return out.reshape(1, new_side * new_side, c)

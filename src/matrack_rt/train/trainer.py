@@ -27,6 +27,7 @@ from torch import nn
 from ..config import MATrackConfig, get_config
 from ..errors import ConfigError
 from ..model import MATrack, load_pretrained_vit, read_checkpoint, save_checkpoint
+from ..model.layers import sample_pos_table
 from ..model.matrack import ConfidenceView, PredictView
 from ..session import cpuinfo_field
 from .data import JitterConfig, PairDataset, ShardedSampler
@@ -166,7 +167,8 @@ def _global_mean(value: torch.Tensor, world: int) -> float:
 
 
 def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = None, mlp_hidden: int | None = None,
-                       head_channels: tuple[int, int, int, int] | None = None) -> Path:
+                       head_channels: tuple[int, int, int, int] | None = None, search_size: int | None = None,
+                       search_factor: float | None = None) -> Path:
     """A small resumable copy of a training checkpoint: fp16 weights, stage and step, no optimizer
     state (AdamW's moments re-estimate within a few dozen steps). About a quarter of ``last.pt``.
 
@@ -178,10 +180,16 @@ def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = Non
     ``mlp_hidden`` / ``head_channels`` narrow every block's MLP and the head's branches, keeping the
     units with the largest weights (``prune``): a start for fine-tuning a faster model. The result
     is checked by loading it strictly into the model its configuration describes; nothing is
-    written when that fails."""
+    written when that fails.
+
+    ``search_size`` / ``search_factor`` change the search crop (a smaller crop is a faster graph 1):
+    the search positional tables are read where the new tokens fall (``search_positions``), every
+    other weight is kept."""
     ckpt = read_checkpoint(src)
     config = dict(ckpt["config"])
     keep = ckpt["state_dict"]
+    if search_size is not None or search_factor is not None:
+        config, keep = search_positions(config, keep, search_size, search_factor)
     if depth is not None:
         if isinstance(depth, bool) or not isinstance(depth, int) or not 1 <= depth <= config["depth"]:
             raise ConfigError(f"depth must be an int in [1, {config['depth']}] (the checkpoint's {src}), got {depth!r}")
@@ -199,6 +207,27 @@ def compact_checkpoint(src: str | Path, dst: str | Path, depth: int | None = Non
     except (RuntimeError, ValueError) as exc:
         raise ConfigError(f"{src}: the compacted weights do not fit their configuration: {exc}") from exc
     return _write_compact(dst, config, keep, *_resume_point(ckpt))
+
+
+def search_positions(config: dict, state: dict, search_size: int | None, search_factor: float | None
+                     ) -> tuple[dict, dict]:
+    """(config, state) for another search crop: ``search_size`` px at ``search_factor`` (either may stay).
+
+    The search positional tables are sampled where the new token grid falls in the old one
+    (``sample_pos_table``; the token step in frame pixels, new over old, is
+    ``(factor' / size') / (factor / size)``). ``search_min_side`` scales with the factor, so the floor
+    still binds below the same target side. Ours, not the paper's (it fixes one crop per model)."""
+    old = MATrackConfig.from_dict(config)
+    size = old.search_size if search_size is None else search_size
+    factor = old.search_factor if search_factor is None else float(search_factor)
+    min_side = int(round(old.search_min_side * factor / old.search_factor))
+    new = old.replace(search_size=size, search_factor=factor, search_min_side=min_side)  # validates both
+    step = (factor / size) / (old.search_factor / old.search_size)
+    state = dict(state)
+    for name, n in (("pos_search", new.layout.search), ("pos_search_o", new.layout.search_o)):
+        side = int(round(n ** 0.5))
+        state[name] = sample_pos_table(state[name], side, step).to(state[name].dtype)
+    return new.to_dict(), state
 
 
 def _resume_point(ckpt: dict) -> tuple[int, int]:
