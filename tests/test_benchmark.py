@@ -612,6 +612,12 @@ def test_ort_modes_benchmark_times_every_setting(micro_export, tmp_path):
     assert rows["sequential_1"]["speed_vs_sequential_1"]["median"] == 1.0
     assert all(row["median_ms"] > 0 for row in rows.values())
     assert rows["parallel_2x2"]["parallel"] and not rows["sequential_2_block4"]["parallel"]
+    # the runtime's rewrites (SkipLayerNormFusion off) against every rewrite, per thread count
+    assert rows["sequential_1"]["disabled_optimizers"] == ["SkipLayerNormFusion"]
+    assert rows["sequential_1_every_rewrite"]["disabled_optimizers"] == []
+    pairs = json.loads(out.read_text())["pairs"]
+    assert set(pairs) == {"rewrites_off_vs_on_1", "rewrites_off_vs_on_2"}
+    assert all(p["median"] > 0 for p in pairs.values())
 
 
 @pytest.mark.parametrize("args, message", [

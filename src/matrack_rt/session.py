@@ -257,8 +257,8 @@ def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "
 # onnxruntime graph rewrites the runtime turns off, each measured slower than what it replaces.
 # SkipLayerNormFusion merges a residual Add and the LayerNorm after it into one SkipLayerNormalization
 # node; on graph 1 that node took 105 us against ~35 us for the Add and LayerNorm it replaced (per-node
-# profile, 1 thread, AVX2 AMD EPYC, session 32) and graph 1 ran 1.04-1.06x faster without it (same
-# outputs within 1.5e-6). `benchmarks/fps.py --ablations` measures it again beside the runtime's choice.
+# profile, 1 thread, AVX2 AMD EPYC, session 32); graph 1 without it ran 1.01-1.06x faster in five
+# interleaved reads (outputs equal within 1.5e-6). `benchmarks/fps.py --ablations` times both ways.
 # CPU sessions only: on a GPU provider the fused kernel is the fast one.
 CPU_DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
 

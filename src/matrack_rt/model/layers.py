@@ -340,11 +340,11 @@ def sample_pos_table(table: torch.Tensor, new_side: int, scale: float) -> torch.
         raise ValueError(f"positional table with {n} tokens is not a square grid")
     if not isinstance(new_side, int) or new_side < 1 or not scale > 0:
         raise ValueError(f"need new_side >= 1 and scale > 0, got {new_side!r}, {scale!r}")
-    u = (torch.arange(new_side, dtype=torch.float64) - (new_side - 1) / 2) * scale + (side - 1) / 2
-    u = u.clamp(0, side - 1)
-    lo = u.floor().long().clamp(max=side - 2) if side > 1 else torch.zeros_like(u, dtype=torch.long)
-    w = (u - lo).to(torch.float32) if side > 1 else torch.zeros(new_side)
-    hi = (lo + 1).clamp(max=side - 1)
+    if side == 1:
+        return table.reshape(1, 1, c).float().expand(1, new_side * new_side, c).clone()
+    u = ((torch.arange(new_side, dtype=torch.float64) - (new_side - 1) / 2) * scale + (side - 1) / 2).clamp(0, side - 1)
+    lo = u.floor().long().clamp(max=side - 2)
+    w, hi = (u - lo).float(), lo + 1
     grid = table.reshape(side, side, c).float()
     rows = grid[lo] * (1 - w)[:, None, None] + grid[hi] * w[:, None, None]  # new rows, old columns
     out = rows[:, lo] * (1 - w)[None, :, None] + rows[:, hi] * w[None, :, None]
