@@ -257,8 +257,8 @@ def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "
 # onnxruntime graph rewrites the runtime turns off, each measured slower than what it replaces.
 # SkipLayerNormFusion merges a residual Add and the LayerNorm after it into one SkipLayerNormalization
 # node; on graph 1 that node took 105 us against ~35 us for the Add and LayerNorm it replaced (per-node
-# profile, 1 thread, AVX2 AMD EPYC, session 32); graph 1 without it ran 1.01-1.06x faster in five
-# interleaved reads (outputs equal within 1.5e-6). `benchmarks/fps.py --ablations` times both ways.
+# profile, 1 thread, AVX2 AMD EPYC, session 32). Graph 1 as a whole gains within noise (ort_modes.py:
+# 1.006x at 1 thread, 1.002x at 2; outputs equal within 1.5e-6); `fps.py --ablations` times both ways.
 # CPU sessions only: on a GPU provider the fused kernel is the fast one.
 CPU_DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
 
