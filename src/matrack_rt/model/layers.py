@@ -333,7 +333,9 @@ def sample_pos_table(table: torch.Tensor, new_side: int, scale: float) -> torch.
 
     For a search crop resized with the same context factor the step grows (the same field, fewer
     tokens); for a smaller crop at the same frame scale (factor shrunk with the size) the step stays 1
-    and the new tokens sit between the old ones: 8 -> 7 tokens reads the means of 2 x 2 neighbours."""
+    and the new tokens sit between the old ones: 8 -> 7 tokens reads the means of 2 x 2 neighbours.
+    ``resample_pos_table`` stays the one for foreign ViT tables (a resize over the same field, bicubic,
+    as timm does); this one is for moving our own model's crop, where only the geometry decides."""
     n, c = table.shape[-2:]
     side = int(round(math.sqrt(n)))
     if side * side != n:
