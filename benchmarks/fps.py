@@ -129,6 +129,10 @@ class ClipRow:
         self.frames, self.box, self.seq, self.i = frames, box, frames[1:], 0
         self.times: list[float] = []
         self.round_fps: list[float] = []
+        # each turn's first frame apart from the rest: it follows another row's turn and the settle pause
+        # (cold caches, pool threads asleep), which a tracker running alone would pay once, not every turn
+        self.turn_first: list[float] = []
+        self.turn_rest: list[float] = []
         self.init()
         self._advance(warmup, record=False)
 
@@ -152,10 +156,21 @@ class ClipRow:
         self.times += ts
         if ts:
             self.round_fps.append(len(ts) / sum(ts))
+            self.turn_first.append(ts[0])
+            self.turn_rest += ts[1:]
 
     def result(self) -> dict:
         return {"frames": len(self.times), **percentiles(self.times), "fps": 1.0 / statistics.fmean(self.times),
-                "round_fps": self.round_fps}
+                "round_fps": self.round_fps, **turn_split(self.turn_first, self.turn_rest)}
+
+
+def turn_split(first: list[float], rest: list[float]) -> dict:
+    """Mean latency of the turns' first frames and of the rest, and the FPS of the rest alone: how much
+    of a row's time is the price of taking turns with other rows (seconds in, milliseconds out)."""
+    out = {"turn_first_ms": 1000 * statistics.fmean(first) if first else None,
+           "turn_rest_ms": 1000 * statistics.fmean(rest) if rest else None}
+    out["fps_turn_rest"] = 1000 / out["turn_rest_ms"] if rest else None
+    return out
 
 
 class TrackerRow(ClipRow):
@@ -677,6 +692,12 @@ def main(argv: list[str] | None = None) -> int:
             summary["best_vs_nanotrack_by_round"] = round_ratio(best, report["peer"])
             if default:
                 summary["default_vs_nanotrack_by_round"] = round_ratio(default, report["peer"])
+            # the same ratios without each turn's first frame (turn_split): a read of what switching rows costs
+            # each tracker, beside the headline, never instead of it
+            if best.get("fps_turn_rest") and report["peer"].get("fps_turn_rest"):
+                summary["best_vs_nanotrack_turn_rest"] = best["fps_turn_rest"] / report["peer"]["fps_turn_rest"]
+                if default and default.get("fps_turn_rest"):
+                    summary["default_vs_nanotrack_turn_rest"] = default["fps_turn_rest"] / report["peer"]["fps_turn_rest"]
         if base_best:
             summary["baseline_best"] = pick(base_best)
             summary["best_vs_baseline_best"] = best["fps"] / base_best["fps"]

@@ -39,6 +39,7 @@ def test_fps_benchmark_writes_json(micro_export, tmp_path):
                 "outside_sessions_fraction"):
         assert row[key] >= 0 or key == "python_other_ms"
     assert row["frames"] == 12 and rep["rounds"] == 5 and len(row["round_fps"]) == 5
+    assert row["turn_first_ms"] > 0 and row["fps_turn_rest"] > 0  # 5 turns of 2-3 frames: both parts timed
     assert rep["summary"]["default_vs_best_by_round"]["rounds"] == 5
     assert rep["torch"] and rep["torch"][0]["fps"] > 0
     assert "ort_fp32_vs_torch_eager_threads1" in rep["ratios"]
@@ -74,6 +75,34 @@ def test_fps_rows_take_turns_in_a_fresh_order_each_round():
         for (p, _), (q, _) in zip(t, t[1:]):
             before.setdefault(q, set()).add(p)
     assert max(len(v) for v in before.values()) >= 2
+
+
+@pytest.mark.parametrize("turns, first_ms, rest_ms", [
+    ([[0.009, 0.005, 0.005], [0.011, 0.005, 0.006]], 10.0, 5.25),  # the first frame of each turn pays the switch
+    ([[0.004], [0.006]], 5.0, None),                               # one-frame turns: nothing but first frames
+    ([[0.002, 0.004, 0.006, 0.008]], 2.0, 6.0),
+])
+def test_fps_rows_time_each_turns_first_frame_apart(turns, first_ms, rest_ms):
+    fps = _fps_module()
+    script = iter(t for turn in turns for t in turn)
+
+    class ScriptedRow(fps.ClipRow):  # a row whose frames take the scripted times, in order
+        def init(self):
+            pass
+
+        def track_one(self, frame, record):
+            return next(script) if record else 0.0
+
+    row = ScriptedRow(frames=list(range(10)), box=(0, 0, 1, 1), warmup=2)
+    for turn in turns:
+        row.run(len(turn))
+    r = row.result()
+    assert r["turn_first_ms"] == pytest.approx(first_ms)
+    assert r["frames"] == sum(map(len, turns))
+    if rest_ms is None:
+        assert r["turn_rest_ms"] is None and r["fps_turn_rest"] is None
+    else:
+        assert r["turn_rest_ms"] == pytest.approx(rest_ms) and r["fps_turn_rest"] == pytest.approx(1000 / rest_ms)
 
 
 @pytest.mark.parametrize("rows", [2, 5, 17])
