@@ -694,10 +694,9 @@ def main(argv: list[str] | None = None) -> int:
                 summary["default_vs_nanotrack_by_round"] = round_ratio(default, report["peer"])
             # the same ratios without each turn's first frame (turn_split): a read of what switching rows costs
             # each tracker, beside the headline, never instead of it
-            if best.get("fps_turn_rest") and report["peer"].get("fps_turn_rest"):
-                summary["best_vs_nanotrack_turn_rest"] = best["fps_turn_rest"] / report["peer"]["fps_turn_rest"]
-                if default and default.get("fps_turn_rest"):
-                    summary["default_vs_nanotrack_turn_rest"] = default["fps_turn_rest"] / report["peer"]["fps_turn_rest"]
+            for name, row in (("best", best), ("default", default)):
+                if row and row.get("fps_turn_rest") and report["peer"].get("fps_turn_rest"):
+                    summary[f"{name}_vs_nanotrack_turn_rest"] = row["fps_turn_rest"] / report["peer"]["fps_turn_rest"]
         if base_best:
             summary["baseline_best"] = pick(base_best)
             summary["best_vs_baseline_best"] = best["fps"] / base_best["fps"]
