@@ -49,6 +49,18 @@ def micro_export(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def micro_self_export(tmp_path_factory):
+    """The same for the template_attention = "self" micro model (graph 2 caches the template stream)."""
+    pytest.importorskip("torch")
+    from matrack_rt.model import build_model
+    from matrack_rt.model.export import export_graphs
+
+    model = well_conditioned(build_model(MICRO.replace(template_attention="self"), seed=3).eval())
+    g1, _ = export_graphs(model, tmp_path_factory.mktemp("micro_self") / "micro_self.onnx")
+    return model, g1
+
+
+@pytest.fixture(scope="session")
 def edge_export(tmp_path_factory):
     pytest.importorskip("torch")
     from matrack_rt.model import build_model

@@ -36,6 +36,7 @@ def test_base_group_sizes_match_the_paper():
         ({"search_min_side": True}, "search_min_side"),
         ({"template_min_side": -1}, "template_min_side"),
         ({"template_min_side": 24.0}, "template_min_side"),
+        ({"template_attention": "asymmetric"}, r"template_attention must be one of \('joint', 'self'\)"),
     ],
 )
 def test_invalid_configs_raise(changes, message):
@@ -51,3 +52,21 @@ def test_roundtrip_and_unknown_keys():
         MATrackConfig.from_dict({**cfg.to_dict(), "depht": 3})
     with pytest.raises(ConfigError, match="unknown configuration"):
         get_config("huge")
+
+
+@pytest.mark.parametrize(
+    "attention, depth, rows",
+    [("joint", 2, 50), ("joint", 4, 50), ("self", 2, 316), ("self", 1, 216), ("self", 4, 516)],
+)
+def test_template_token_rows(attention, depth, rows):
+    """joint: the 50 fused template tokens of edge; self: alignment k, v (2 x 50), per block k, v
+    (2 x 50) and z_d (16)."""
+    assert CONFIGS["edge"].replace(template_attention=attention, depth=depth).template_token_rows == rows
+
+
+def test_joint_attention_is_left_out_of_the_dict_and_self_roundtrips():
+    """Configs (and so model ids) from before template_attention existed stay the same."""
+    assert "template_attention" not in CONFIGS["edge"].to_dict()
+    cached = CONFIGS["edge"].replace(template_attention="self")
+    assert cached.to_dict()["template_attention"] == "self"
+    assert MATrackConfig.from_dict(cached.to_dict()) == cached

@@ -10,12 +10,12 @@ from matrack_rt.model.torch_backend import TorchBackend  # noqa: E402
 from matrack_rt.synth import SceneConfig, make_sequence  # noqa: E402
 
 
-@pytest.mark.parametrize("fixture", ["micro_export", "edge_export"])
+@pytest.mark.parametrize("fixture", ["micro_export", "micro_self_export", "edge_export"])
 def test_tracker_parity_over_a_synthetic_sequence(fixture, request):
     model, g1 = request.getfixturevalue(fixture)
     seq = make_sequence(1_000_500, 110, SceneConfig(width=240, height=180, backgrounds="procedural"))
     # every frame is an update candidate and the band admits all, so updates follow s_c exactly
-    opts = dict(min_update_interval=3, update_band=(0.0, 1.0) if fixture == "micro_export" else (0.5, 1.0),
+    opts = dict(min_update_interval=3, update_band=(0.5, 1.0) if fixture == "edge_export" else (0.0, 1.0),
                 lost_threshold=0.0)
     ort_t = Tracker(OnnxModel(g1, providers=["CPUExecutionProvider"]), **opts)
     torch_t = Tracker(TorchBackend(model), **opts)

@@ -105,8 +105,9 @@ def test_model_argument_of_wrong_type():
         Tracker(12345)
 
 
-def test_sessions_run_on_random_inputs(micro_export, rng):
-    _, g1 = micro_export
+@pytest.mark.parametrize("fixture", ["micro_export", "micro_self_export"])
+def test_sessions_run_on_random_inputs(fixture, request, rng):
+    _, g1 = request.getfixturevalue(fixture)
     m = OnnxModel(g1)
     t = (rng.random((1, 32, 32, 3)) * 255).astype(np.uint8)
     tokens = encode_templates(m, t, t)

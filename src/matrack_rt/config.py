@@ -17,6 +17,7 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # "patch": the paper's O-ViT patch conv; "mobilenet_v2": ImageNet MobileNetV2 to stride 8 (ours).
 STEMS = ("patch", "mobilenet_v2")
+TEMPLATE_ATTENTION = ("joint", "self")  # MATrackConfig.template_attention
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,13 @@ class MATrackConfig:
             16x16 conv with stride 8). ``"mobilenet_v2"`` (ours, for edge models) is ImageNet
             MobileNetV2's stride-8 stage followed by a 2x2 conv with stride 1: the same 16 px / 8 px
             grid of ordinary and O-patches, with pretrained features under it.
+        template_attention: who the template tokens attend to inside the O-ViT blocks. ``"joint"``
+            (the paper's one-stream blocks): every token of a group attends to the whole group,
+            search tokens included. ``"self"`` (ours, for speed; MixFormer's asymmetric attention):
+            template queries attend to their own templates only, so the template stream does not
+            depend on the search frame; graph 2 runs it once per template pair and hands graph 1 its
+            keys and values (``template_token_rows``), and graph 1 runs the blocks on the search
+            tokens alone. Each stream's AKTG takes its group mean over its own tokens.
     """
 
     name: str
@@ -99,6 +107,7 @@ class MATrackConfig:
     mean: tuple[float, float, float] = IMAGENET_MEAN
     std: tuple[float, float, float] = IMAGENET_STD
     stem: str = "patch"
+    template_attention: str = "joint"
     # Fixed by the O-ViT: one 16x16 conv with stride 8 (DESIGN.md section 1).
     patch_size: int = field(default=16, init=False)
     patch_stride: int = field(default=8, init=False)
@@ -137,6 +146,8 @@ class MATrackConfig:
             )
         if self.stem not in STEMS:
             raise ConfigError(f"stem must be one of {STEMS}, got {self.stem!r}")
+        if self.template_attention not in TEMPLATE_ATTENTION:
+            raise ConfigError(f"template_attention must be one of {TEMPLATE_ATTENTION}, got {self.template_attention!r}")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
             raise ConfigError(f"mean/std must be 3 values with std > 0, got {self.mean}, {self.std}")
 
@@ -161,10 +172,24 @@ class MATrackConfig:
         return TokenLayout(search=so * so, search_o=(gs // 2) ** 2, template=to * to,
                            template_o=(gt // 2) ** 2)
 
+    @property
+    def template_token_rows(self) -> int:
+        """Rows of graph 1's ``template_tokens`` input (each ``embed_dim`` wide). ``"joint"``: the MHB's
+        fused template tokens [z_s, z_d, z_so, z_do]. ``"self"``: the template stream's cache, the
+        search alignment's keys and values, each block's template keys and gated values (2 x N_t rows
+        each), and the final dynamic-template tokens (``MATrack.template_cache``)."""
+        lay = self.layout
+        n_t = 2 * lay.template + 2 * lay.template_o
+        if self.template_attention == "joint":
+            return n_t
+        return 2 * n_t * (1 + self.depth) + lay.template
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d.pop("patch_size")
         d.pop("patch_stride")
+        if d["template_attention"] == "joint":  # left out: files and checkpoints from before it keep their ids
+            d.pop("template_attention")
         d["head_channels"] = list(d["head_channels"])
         d["mean"], d["std"] = list(d["mean"]), list(d["std"])
         return d

@@ -184,7 +184,7 @@ class ModelMetadata:
         except ConfigError as exc:
             raise ModelFileError(f"{self.config_name}: the configuration in its metadata is unusable: {exc}") from exc
         lay, c = cfg.layout, cfg.embed_dim
-        return {"template_tokens": (1, 2 * lay.template + 2 * lay.template_o, c),
+        return {"template_tokens": (1, cfg.template_token_rows, c),
                 "search_tokens": (1, lay.search, c), "dynamic_tokens": (1, lay.template, c)}
 
     def zero_tokens(self) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,27 @@ def test_edge_parity(edge_export):
     parity(model, g1, seeds=[5, 6, 7])
 
 
+@pytest.mark.parametrize("config", [
+    MICRO.replace(template_attention="self"),
+    MICRO.replace(template_attention="self", depth=1),
+    # the shape a fast edge model takes: two blocks, 112 px search crop
+    "edge:search_size=112,depth=2,template_attention=self",
+])
+def test_self_attention_parity(tmp_path, config):
+    """template_attention = "self": graph 2 writes the template stream's cache, graph 1 reads it."""
+    if isinstance(config, str):
+        name, changes = config.split(":")
+        from matrack_rt.config import get_config
+
+        kv = dict(item.split("=") for item in changes.split(","))
+        config = get_config(name).replace(**{k: (v if k == "template_attention" else int(v)) for k, v in kv.items()})
+    model = well_conditioned(build_model(config, seed=21).eval())
+    g1, _ = export_graphs(model, tmp_path / "self.onnx")
+    shape = ort.InferenceSession(str(g1), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
+    assert shape == [1, config.template_token_rows, config.embed_dim]
+    parity(model, g1, seeds=[8, 9])
+
+
 def test_metadata_and_shared_model_id(edge_export):
     _, g1 = edge_export
     m1, m2 = onnx.load(str(g1)), onnx.load(ntc_path_for(str(g1)))

@@ -90,6 +90,80 @@ def test_backbone_equals_plain_reference(depth):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
 
 
+def _reference_features_self(model, template_static, template_dynamic, search):
+    """The template_attention = "self" backbone written the plain way: canonical groups, six MHB
+    cross-attentions, and per block a template stream (each template group z, z_o attends to itself)
+    and a search stream (x and x_o attend to themselves and to their block's template group, as it
+    enters the block), the AKTG map applied to the attention map literally, each stream's map from
+    its own tokens."""
+    pe, mhb = model.patch_embed, model.mhb
+    x, x_o = pe(model.preprocess(search))
+    z_s, z_so = pe(model.preprocess(template_static))
+    z_d, z_do = pe(model.preprocess(template_dynamic))
+    x, x_o = x + model.pos_search, x_o + model.pos_search_o
+    z_s, z_d = z_s + model.pos_template, z_d + model.pos_template
+    z_so, z_do = z_so + model.pos_template_o, z_do + model.pos_template_o
+    tf, sa = mhb.template_fusion, mhb.search_alignment
+    z = torch.cat([tf(z_s, z_d), tf(z_d, z_s)], dim=1)
+    z_o = torch.cat([tf(z_so, z_do), tf(z_do, z_so)], dim=1)
+    x, x_o = sa(x, z), sa(x_o, z_o)
+
+    for i, block in enumerate(model.blocks):
+        attn, h = block.attn, block.attn.heads
+
+        def heads(tokens):
+            y = block.norm1(tokens)
+            b, n, c = y.shape
+            q, k, v = attn.qkv(y).reshape(b, n, 3, h, c // h).permute(2, 0, 3, 1, 4)
+            gate = attn.aktg(attn.aktg.local(y.reshape(b, n, h, c // h).transpose(1, 2)))
+            return q, k, v, gate
+
+        def update(tokens, q, k, v, gate):
+            a = torch.softmax(q @ k.transpose(-1, -2) * attn.scale, dim=-1)
+            out = (a * gate.unsqueeze(2) + a) @ v
+            b, _, n, d = out.shape
+            tokens = tokens + attn.proj(out.transpose(1, 2).reshape(b, n, h * d))
+            return tokens + block.mlp(block.norm2(tokens))
+
+        partners = ((x, z), (x_o, z_o)) if i % 2 == 0 else ((x, z_o), (x_o, z))
+        new_search = []
+        for s, t in partners:
+            qs, ks, vs, gs = heads(s)
+            _, kt, vt, gt = heads(t)
+            new_search.append(update(s, qs, torch.cat([ks, kt], 2), torch.cat([vs, vt], 2), torch.cat([gs, gt], 2)))
+        z, z_o = (update(t, *heads(t)) for t in (z, z_o))
+        x, x_o = new_search
+    n_z = model.config.layout.template
+    return model.norm(x), model.norm(z)[:, n_z:]
+
+
+@pytest.mark.parametrize("depth", [1, 2, 3])
+def test_self_attention_backbone_equals_plain_reference(depth):
+    """The cache (packed keys / values, the head-major reshape) and the search stream's group pairing
+    change no number of the template_attention = "self" model."""
+    cfg = MATrackConfig(**{**MICRO.to_dict(), "depth": depth, "template_attention": "self"})
+    model = build_model(cfg, seed=10 + depth).eval()
+    inp = model.example_inputs(batch=2, generator=torch.Generator().manual_seed(depth))
+    with torch.no_grad():
+        cache = model.encode_templates(inp["template_static"], inp["template_dynamic"])
+        out = model.predict_tokens(cache, inp["search"])
+        want = _reference_features_self(model, **inp)
+    assert cache.shape == (2, cfg.template_token_rows, cfg.embed_dim)
+    for g, w in zip((out["search_tokens"], out["dynamic_tokens"]), want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+
+
+def test_self_attention_model_takes_the_joint_models_weights():
+    """The same parameters: a joint checkpoint fine-tunes into the "self" model (and the two differ)."""
+    joint = build_model(MICRO, seed=5).eval()
+    cached = build_model(MICRO.replace(template_attention="self"), seed=6).eval()
+    cached.load_state_dict(joint.state_dict(), strict=True)
+    inp = joint.example_inputs(generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        a, b = joint.predict(**inp)["score_map"], cached.predict(**inp)["score_map"]
+    assert a.shape == b.shape and (a - b).abs().max() > 1e-6
+
+
 def test_single_block_keeps_its_two_groups_apart():
     """Tokens of group 2 never reach group 1's outputs within one block: bit-equal, no path at all."""
     model = build_model(MICRO, seed=1).eval()

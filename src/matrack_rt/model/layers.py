@@ -70,9 +70,15 @@ class CrossAttention(nn.Module):
 
     def forward(self, query: torch.Tensor, context: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
         """``bias`` (Nq, Nk), from ``group_bias``: several independent query/context pairs in one call."""
-        q = _split_heads(self.q(self.norm_q(query)), self.heads)
+        return self.attend(query, *self.context_kv(context), bias)
+
+    def context_kv(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values (B, h, Nk, d) of ``context``: what a cache keeps for a context that does not change."""
         k, v = self.kv(self.norm_kv(context)).chunk(2, dim=-1)
-        k, v = _split_heads(k, self.heads), _split_heads(v, self.heads)
+        return _split_heads(k, self.heads), _split_heads(v, self.heads)
+
+    def attend(self, query: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+        q = _split_heads(self.q(self.norm_q(query)), self.heads)
         scores = (q @ k.transpose(-2, -1)) * self.scale
         attn = torch.softmax(scores if bias is None else scores + bias, dim=-1)
         return query + self.proj(_merge_heads(attn @ v))
@@ -113,6 +119,12 @@ class MultiscaleHierarchyBlender(nn.Module):
     def align_search(self, x, x_o, f_t) -> tuple[torch.Tensor, torch.Tensor]:
         """Eq. 3: F_R = CA(X, F_Z), F_Ro = CA(X_o, F_Zo), with ``f_t`` from ``fuse_templates``."""
         f_r = self.search_alignment(torch.cat([x, x_o], dim=1), f_t, self.alignment_bias)
+        n_x = x.shape[1]
+        return f_r[:, :n_x], f_r[:, n_x:]
+
+    def align_search_kv(self, x, x_o, k, v) -> tuple[torch.Tensor, torch.Tensor]:
+        """The same from the alignment's keys and values of ``f_t`` (``search_alignment.context_kv``)."""
+        f_r = self.search_alignment.attend(torch.cat([x, x_o], dim=1), k, v, self.alignment_bias)
         n_x = x.shape[1]
         return f_r[:, :n_x], f_r[:, n_x:]
 
@@ -172,15 +184,13 @@ class GroupedGatedAttention(nn.Module):
         """``rows``: the query rows wanted, one span (global token indices) or None (no rows) per
         group; None: all rows. Keys, values and the AKTG map always cover the whole group, so the
         rows that are kept are exact."""
-        b, n, c = x.shape
-        sizes = (split, n - split)
-        q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
-        local = self.aktg.local(_split_heads(x, self.heads))
-        glob = torch.cat([g.mean(dim=2, keepdim=True).expand_as(g) for g in local.split(sizes, dim=2)], dim=2)
-        gate = self.aktg(local, glob)  # B, h, N: each key's keep weight, AKTG means taken per group
-        # (A * M + A) V with M on the key axis is A ((1 + M) * V): scaling the value rows once
-        # (N x d) instead of each group's N x N map gives the same product in fewer, smaller ops.
-        v = v * (1.0 + gate).unsqueeze(-1)
+        return self.grouped(x, split, rows)[0]
+
+    def grouped(self, x: torch.Tensor, split: int, rows: tuple[Span | None, Span | None] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``forward``'s output with the keys and gated values (B, h, N, d) it attended to."""
+        sizes = (split, x.shape[1] - split)
+        q, k, v = self.gated_qkv(x, sizes)
         outs = []
         for i, (qg, kg, vg) in enumerate(zip(q.split(sizes, dim=2), k.split(sizes, dim=2), v.split(sizes, dim=2))):
             if rows is not None:
@@ -188,9 +198,40 @@ class GroupedGatedAttention(nn.Module):
                     continue
                 offset = 0 if i == 0 else split
                 qg = qg[:, :, rows[i][0] - offset:rows[i][1] - offset]
-            attn = torch.softmax((qg @ kg.transpose(-2, -1)) * self.scale, dim=-1)
-            outs.append(attn @ vg)
-        return self.proj(_merge_heads(torch.cat(outs, dim=2)))
+            outs.append(self._attend(qg, kg, vg))
+        return self.proj(_merge_heads(torch.cat(outs, dim=2))), k, v
+
+    def gated_qkv(self, x: torch.Tensor, sizes: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Queries, keys and AKTG-gated values (B, h, N, d) of tokens whose contiguous attention groups
+        have ``sizes``; each group's AKTG mean is taken over that group."""
+        b, n, c = x.shape
+        q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
+        local = self.aktg.local(_split_heads(x, self.heads))
+        if len(sizes) == 1:
+            glob = local.mean(dim=2, keepdim=True).expand_as(local)
+        else:
+            glob = torch.cat([g.mean(dim=2, keepdim=True).expand_as(g) for g in local.split(sizes, dim=2)], dim=2)
+        gate = self.aktg(local, glob)  # B, h, N: each key's keep weight, AKTG means taken per group
+        # (A * M + A) V with M on the key axis is A ((1 + M) * V): scaling the value rows once
+        # (N x d) instead of each group's N x N map gives the same product in fewer, smaller ops.
+        return q, k, v * (1.0 + gate).unsqueeze(-1)
+
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return torch.softmax((q @ k.transpose(-2, -1)) * self.scale, dim=-1) @ v
+
+    def with_context(self, x: torch.Tensor, sizes: tuple[int, ...],
+                     context: tuple[tuple[torch.Tensor, torch.Tensor], ...]) -> torch.Tensor:
+        """Search-stream attention of ``template_attention = "self"``: each group of ``x`` (contiguous,
+        ``sizes``) attends to itself and to its ``context`` (keys, gated values (B, h, n, d): the
+        template stream's, cached), one pair per group."""
+        q, k, v = self.gated_qkv(x, sizes)
+        if len(sizes) == 1:
+            groups = ((q, k, v),)
+        else:
+            groups = tuple(zip(q.split(sizes, dim=2), k.split(sizes, dim=2), v.split(sizes, dim=2)))
+        outs = [self._attend(qg, torch.cat([kg, kc], dim=2), torch.cat([vg, vc], dim=2))
+                for (qg, kg, vg), (kc, vc) in zip(groups, context, strict=True)]
+        return self.proj(_merge_heads(outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)))
 
 
 class OViTBlock(nn.Module):
@@ -210,6 +251,20 @@ class OViTBlock(nn.Module):
             kept = [x[:, r[0]:r[1]] for r in rows if r is not None]
             x = kept[0] if len(kept) == 1 else torch.cat(kept, dim=1)
         x = x + out
+        return x + self.mlp(self.norm2(x))
+
+    def forward_templates(self, t: torch.Tensor, split: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Template stream of ``template_attention = "self"``: two template groups ``[0, split)``,
+        ``[split, N)``, each attending to itself alone. Returns the block's output and the keys and
+        gated values (B, h, N, d) the search stream attends to (``with_context``)."""
+        out, k, v = self.attn.grouped(self.norm1(t), split)
+        t = t + out
+        return t + self.mlp(self.norm2(t)), k, v
+
+    def forward_search(self, x: torch.Tensor, sizes: tuple[int, ...],
+                       context: tuple[tuple[torch.Tensor, torch.Tensor], ...]) -> torch.Tensor:
+        """Search stream of ``template_attention = "self"``: see ``GroupedGatedAttention.with_context``."""
+        x = x + self.attn.with_context(self.norm1(x), sizes, context)
         return x + self.mlp(self.norm2(x))
 
 

@@ -95,11 +95,63 @@ class MATrack(nn.Module):
         # both templates in one stem call (the stem's BatchNorm is frozen: batching changes nothing)
         z, z_o = self.patch_embed(self.preprocess(torch.cat([template_static, template_dynamic], dim=0)))
         (z_s, z_d), (z_so, z_do) = z.chunk(2, dim=0), z_o.chunk(2, dim=0)
-        return self.mhb.fuse_templates(z_s + self.pos_template, z_d + self.pos_template,
-                                       z_so + self.pos_template_o, z_do + self.pos_template_o)
+        f_t = self.mhb.fuse_templates(z_s + self.pos_template, z_d + self.pos_template,
+                                      z_so + self.pos_template_o, z_do + self.pos_template_o)
+        return f_t if self.config.template_attention == "joint" else self.template_cache(f_t)
+
+    # --- template_attention = "self": the template stream, cached ---------------------------------
+    # Cache rows (B, R, C), R = config.template_token_rows: the search alignment's keys and values of
+    # f_t, then per block the template stream's keys and gated values (both over [z, z_o]), then the
+    # final-normed z_d. Keys and values are (B, h, N_t, d) stored as (B, N_t, C) by a plain reshape
+    # (head-major, rows are not tokens): graph 1 reshapes them back, with no transpose per frame.
+    def template_cache(self, f_t: torch.Tensor) -> torch.Tensor:
+        """The template stream on the fused template tokens ``f_t`` [z_s, z_d, z_so, z_do]: blocks in
+        which templates attend to templates only (each block's groups z and z_o), as one tensor."""
+        b, n_t, c = f_t.shape
+        packed = [kv.reshape(b, n_t, c) for kv in self.mhb.search_alignment.context_kv(f_t)]
+        t, n_z = f_t, 2 * self.config.layout.template
+        for block in self.blocks:
+            t, k, v = block.forward_templates(t, n_z)
+            packed += [k.reshape(b, n_t, c), v.reshape(b, n_t, c)]
+        lay = self.config.layout
+        packed.append(self.norm(t)[:, lay.template:2 * lay.template])  # z_d, for the NTC
+        return torch.cat(packed, dim=1)
+
+    def _unpack_cache(self, cache: torch.Tensor):
+        """(alignment k, v), [(k, v) per block], z_d from ``template_cache``'s tensor."""
+        lay, c, h = self.config.layout, self.config.embed_dim, self.config.num_heads
+        n_t, b = 2 * lay.template + 2 * lay.template_o, cache.shape[0]
+        n_kv = 2 * (1 + len(self.blocks))
+        parts = cache.split([n_t] * n_kv + [lay.template], dim=1)
+        mh = self.config.mhb_heads
+        align = tuple(p.reshape(b, mh, n_t, c // mh) for p in parts[:2])
+        blocks = [tuple(p.reshape(b, h, n_t, c // h) for p in parts[2 + 2 * i:4 + 2 * i]) for i in range(len(self.blocks))]
+        return align, blocks, parts[-1]
+
+    def _features_self(self, cache, search) -> tuple[torch.Tensor, torch.Tensor]:
+        """``forward_features`` of the "self" model: the search tokens through the blocks, attending
+        to themselves and to the cached template keys and values; z_d comes from the cache."""
+        lay = self.config.layout
+        align, blocks, z_d = self._unpack_cache(cache)
+        x, x_o = self.patch_embed(self.preprocess(search))
+        x, x_o = self.mhb.align_search_kv(x + self.pos_search, x_o + self.pos_search_o, *align)
+        n_z = 2 * lay.template
+        s, last = torch.cat([x, x_o], dim=1), len(self.blocks) - 1
+        for i, (block, (k, v)) in enumerate(zip(self.blocks, blocks)):
+            z_kv = (k[:, :, :n_z], v[:, :, :n_z])
+            zo_kv = (k[:, :, n_z:], v[:, :, n_z:])
+            # the groups of the joint model: even blocks x with z and x_o with z_o, odd blocks swapped
+            context = (z_kv, zo_kv) if i % 2 == 0 else (zo_kv, z_kv)
+            if i < last:
+                s = block.forward_search(s, (lay.search, lay.search_o), context)
+            else:  # the head reads x alone: x_o (queries and keys: the other group) is not needed
+                s = block.forward_search(s[:, :lay.search], (lay.search,), context[:1])
+        return self.norm(s), z_d
 
     def forward_features(self, template_tokens, search) -> tuple[torch.Tensor, torch.Tensor]:
         """Backbone: final-normed search tokens x (B, N_x, C) and dynamic-template tokens z_d (B, N_z, C)."""
+        if self.config.template_attention == "self":
+            return self._features_self(template_tokens, search)
         x, x_o = self.patch_embed(self.preprocess(search))
         x, x_o = self.mhb.align_search(x + self.pos_search, x_o + self.pos_search_o, template_tokens)
         n, n_z = self._group_sizes(), 2 * self.config.layout.template
