@@ -10,6 +10,8 @@ one) in; the confidence s_c in (0, 1) and the template tokens of that pair out. 
 do not depend on the search frame (stem + MHB template fusion, paper eq. 1-2), so the runtime keeps
 them and graph 1 never recomputes them: 12% of graph 1's time on the edge model (benchmarks/results).
 At init there are no tokens yet: the runtime feeds zeros and reads only ``template_tokens``.
+For a model with ``template_attention = "self"`` the template tokens are graph 2's cache of the whole
+template stream (``MATrackConfig.template_token_rows`` rows); the contract is the same.
 """
 
 GRAPH1_INPUTS = ("template_tokens", "search")

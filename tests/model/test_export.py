@@ -88,6 +88,8 @@ def test_metadata_and_shared_model_id(edge_export):
     assert p1["matrack_rt.stem"].startswith("mobilenet_v2: torchvision MobileNetV2, ImageNet-1k")
     assert "sha256 b03531047ffacf1e" in p1["matrack_rt.stem"]
     assert 0.5 < float(p1["matrack_rt.gflops"]) < 1.5
+    g1, g2 = float(p1["matrack_rt.gflops_graph1"]), float(p1["matrack_rt.gflops_graph2"])
+    assert abs(g1 + g2 - float(p1["matrack_rt.gflops"])) <= 0.0011 and g1 > g2 > 0
     assert 17 <= m1.opset_import[0].version <= 20
     onnx.checker.check_model(m1, full_check=True)
     def shapes(m):

@@ -153,6 +153,17 @@ def test_self_attention_backbone_equals_plain_reference(depth):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
 
 
+def test_self_attention_moves_the_template_stream_from_graph_1_to_graph_2():
+    """What the mode is for: graph 1 (every frame) loses the template rows, graph 2 gains them."""
+    from matrack_rt.model.matrack import count_graph_flops
+
+    joint_cfg = get_config("edge").replace(search_size=112, depth=2, mlp_ratio=2.0, head_channels=(48, 32, 16, 8))
+    (j1, j2), (s1, s2) = (count_graph_flops(build_model(c, seed=0)) for c in
+                          (joint_cfg, joint_cfg.replace(template_attention="self")))
+    assert s1 < 0.8 * j1 and s2 > j2
+    assert abs((s1 + s2) - (j1 + j2)) < 0.1 * (j1 + j2)  # the same work, moved (within a tenth)
+
+
 def test_self_attention_model_takes_the_joint_models_weights():
     """The same parameters: a joint checkpoint fine-tunes into the "self" model (and the two differ)."""
     joint = build_model(MICRO, seed=5).eval()

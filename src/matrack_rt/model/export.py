@@ -95,9 +95,15 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
     g2_path = Path(ntc_path_for(str(g1_path)))
     g1_path.parent.mkdir(parents=True, exist_ok=True)
     mid = model_id(model)
-    from .matrack import count_flops
+    from .matrack import count_graph_flops
 
-    gflops = f"{count_flops(model) / 1e9:.3f}"  # both graphs, for `matrack-rt info` and the docs
+    g1_flops, g2_flops = count_graph_flops(model)
+    flops = {  # for `matrack-rt info` and the docs: both graphs (an upper bound per frame), and each
+        "matrack_rt.gflops": f"{(g1_flops + g2_flops) / 1e9:.3f}",
+        # graph 1 runs every frame, graph 2 at init and at most every min_update_interval frames
+        "matrack_rt.gflops_graph1": f"{g1_flops / 1e9:.3f}",
+        "matrack_rt.gflops_graph2": f"{g2_flops / 1e9:.3f}",
+    }
     ins = model.example_inputs(generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         out = model(**ins)
@@ -112,7 +118,7 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
         tmp = path.with_name(path.name + ".tmp")
         _export(module, args, tmp, names_in, names_out, opset)
         proto = onnx.load(str(tmp))
-        set_metadata(proto, {**metadata_for(model, role, mid), "matrack_rt.gflops": gflops})
+        set_metadata(proto, {**metadata_for(model, role, mid), **flops})
         onnx.checker.check_model(proto, full_check=True)
         onnx.save(proto, str(tmp))
         tmp.replace(path)
