@@ -147,7 +147,8 @@ class MATrackConfig:
         if self.stem not in STEMS:
             raise ConfigError(f"stem must be one of {STEMS}, got {self.stem!r}")
         if self.template_attention not in TEMPLATE_ATTENTION:
-            raise ConfigError(f"template_attention must be one of {TEMPLATE_ATTENTION}, got {self.template_attention!r}")
+            raise ConfigError(
+                f"template_attention must be one of {TEMPLATE_ATTENTION}, got {self.template_attention!r}")
         if len(self.mean) != 3 or len(self.std) != 3 or min(self.std) <= 0:
             raise ConfigError(f"mean/std must be 3 values with std > 0, got {self.mean}, {self.std}")
 

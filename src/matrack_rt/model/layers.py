@@ -77,7 +77,8 @@ class CrossAttention(nn.Module):
         k, v = self.kv(self.norm_kv(context)).chunk(2, dim=-1)
         return _split_heads(k, self.heads), _split_heads(v, self.heads)
 
-    def attend(self, query: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    def attend(self, query: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+               bias: torch.Tensor | None = None) -> torch.Tensor:
         q = _split_heads(self.q(self.norm_q(query)), self.heads)
         scores = (q @ k.transpose(-2, -1)) * self.scale
         attn = torch.softmax(scores if bias is None else scores + bias, dim=-1)

@@ -125,7 +125,8 @@ class MATrack(nn.Module):
         parts = cache.split([n_t] * n_kv + [lay.template], dim=1)
         mh = self.config.mhb_heads
         align = tuple(p.reshape(b, mh, n_t, c // mh) for p in parts[:2])
-        blocks = [tuple(p.reshape(b, h, n_t, c // h) for p in parts[2 + 2 * i:4 + 2 * i]) for i in range(len(self.blocks))]
+        blocks = [tuple(p.reshape(b, h, n_t, c // h) for p in parts[2 + 2 * i:4 + 2 * i])
+                  for i in range(len(self.blocks))]
         return align, blocks, parts[-1]
 
     def _features_self(self, cache, search) -> tuple[torch.Tensor, torch.Tensor]:
