@@ -39,11 +39,9 @@ def test_base_has_707_tokens_and_about_100m_parameters():
     assert 90e6 < count_parameters(model) < 105e6  # DESIGN: an OTETrack-style ViT-B lands near 90-100M
 
 
-def _reference_features(model, template_static, template_dynamic, search):
-    """The backbone written the plain way (DESIGN.md section 2), the oracle for the fast one:
-    canonical token order [x, x_o, z_s, z_d, z_so, z_do], six separate MHB cross-attentions,
-    per-group attention by gathering each group's spans, every block on every token."""
-    lay = model.config.layout
+def _reference_mhb(model, template_static, template_dynamic, search):
+    """Stem, positions and the MHB written the plain way, six separate cross-attentions:
+    the aligned search groups x, x_o and the fused template groups [z_s, z_d], [z_so, z_do]."""
     pe, mhb = model.patch_embed, model.mhb
     x, x_o = pe(model.preprocess(search))
     z_s, z_so = pe(model.preprocess(template_static))
@@ -54,7 +52,15 @@ def _reference_features(model, template_static, template_dynamic, search):
     tf, sa = mhb.template_fusion, mhb.search_alignment
     f_z = torch.cat([tf(z_s, z_d), tf(z_d, z_s)], dim=1)
     f_zo = torch.cat([tf(z_so, z_do), tf(z_do, z_so)], dim=1)
-    tokens = torch.cat([sa(x, f_z), sa(x_o, f_zo), f_z, f_zo], dim=1)
+    return sa(x, f_z), sa(x_o, f_zo), f_z, f_zo
+
+
+def _reference_features(model, template_static, template_dynamic, search):
+    """The backbone written the plain way (DESIGN.md section 2), the oracle for the fast one:
+    canonical token order [x, x_o, z_s, z_d, z_so, z_do], six separate MHB cross-attentions,
+    per-group attention by gathering each group's spans, every block on every token."""
+    lay = model.config.layout
+    tokens = torch.cat(_reference_mhb(model, template_static, template_dynamic, search), dim=1)
     sp = {g: lay.span(g) for g in ("x", "x_o", "z_s", "z_d", "z_so", "z_do")}
     z, zo = (sp["z_s"][0], sp["z_d"][1]), (sp["z_so"][0], sp["z_do"][1])
     parities = (((sp["x"], z), (sp["x_o"], zo)), ((sp["x"], zo), (sp["x_o"], z)))
@@ -96,17 +102,7 @@ def _reference_features_self(model, template_static, template_dynamic, search):
     and a search stream (x and x_o attend to themselves and to their block's template group, as it
     enters the block), the AKTG map applied to the attention map literally, each stream's map from
     its own tokens."""
-    pe, mhb = model.patch_embed, model.mhb
-    x, x_o = pe(model.preprocess(search))
-    z_s, z_so = pe(model.preprocess(template_static))
-    z_d, z_do = pe(model.preprocess(template_dynamic))
-    x, x_o = x + model.pos_search, x_o + model.pos_search_o
-    z_s, z_d = z_s + model.pos_template, z_d + model.pos_template
-    z_so, z_do = z_so + model.pos_template_o, z_do + model.pos_template_o
-    tf, sa = mhb.template_fusion, mhb.search_alignment
-    z = torch.cat([tf(z_s, z_d), tf(z_d, z_s)], dim=1)
-    z_o = torch.cat([tf(z_so, z_do), tf(z_do, z_so)], dim=1)
-    x, x_o = sa(x, z), sa(x_o, z_o)
+    x, x_o, z, z_o = _reference_mhb(model, template_static, template_dynamic, search)
 
     for i, block in enumerate(model.blocks):
         attn, h = block.attn, block.attn.heads
