@@ -13,8 +13,10 @@ torch = pytest.importorskip("torch")
 from matrack_rt.errors import ConfigError  # noqa: E402
 from matrack_rt.model import load_checkpoint, read_checkpoint  # noqa: E402
 from matrack_rt.train import TrainConfig, train  # noqa: E402
-from matrack_rt.train.losses import gaussian_target, presence_loss, score_ce, siou_loss  # noqa: E402
-from matrack_rt.train.trainer import cpu_flags, stage1_loss, use_bf16  # noqa: E402
+from matrack_rt.config import get_config  # noqa: E402
+from matrack_rt.model import MATrack, save_checkpoint  # noqa: E402
+from matrack_rt.train.losses import gaussian_target, presence_loss, score_ce, score_distill_kl, siou_loss  # noqa: E402
+from matrack_rt.train.trainer import DistillConfig, cpu_flags, load_teacher, stage1_loss, use_bf16  # noqa: E402
 
 TINY_MODEL = {"search_size": 64, "template_size": 32, "embed_dim": 32, "depth": 2, "num_heads": 2,
               "mhb_heads": 2, "aktg_hidden": 8, "head_channels": [16, 8, 8, 8], "ntc_dim": 16}
@@ -125,6 +127,62 @@ def test_training_with_the_presence_term_runs_and_logs_it(tmp_path):
     train(cfg)
     log = [r for r in read_log(tmp_path) if r["stage"] == 1]
     assert len(log) == 4 and all(r["presence"] > 0 for r in log)
+
+
+LN3 = 1.0986122886681098
+
+
+@pytest.mark.parametrize("student, teacher, temperature, expected", [
+    ([0.0, 0.0], [0.0, 0.0], 1.0, 0.0),
+    ([1.0, -2.0], [4.0, 1.0], 1.0, 0.0),            # the same softmax: a constant added to every logit
+    ([0.0, 0.0], [LN3, 0.0], 1.0, 0.1308121),       # 0.75 ln 1.5 + 0.25 ln 0.5
+    ([LN3, 0.0], [0.0, 0.0], 1.0, 0.1438410),       # KL is not symmetric: teacher || student
+    ([0.0, 0.0], [LN3, 0.0], 2.0, 0.1453632),       # softer teacher [0.634, 0.366], times T^2 = 4
+])
+def test_score_distill_kl_table(student, teacher, temperature, expected):
+    s, t = torch.tensor([student]).view(1, 1, 1, 2), torch.tensor([teacher]).view(1, 1, 1, 2)
+    assert score_distill_kl(s, t, temperature).item() == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"teacher": ""}, "teacher must be a checkpoint path"), ({"score_weight": -1.0}, "score_weight"),
+    ({"box_weight": float("nan")}, "box_weight"), ({"temperature": 0.0}, "temperature must be > 0"),
+    ({"score_weight": True}, "score_weight"),
+])
+def test_bad_distill_config(tmp_path, bad, message):
+    with pytest.raises(ConfigError, match=message):
+        tiny_config(tmp_path, distill={"teacher": "t.pt", **bad})
+
+
+def _tiny_teacher(path, seed=123, **over):
+    torch.manual_seed(seed)
+    save_checkpoint(path, MATrack(get_config("edge_patch").replace(**{**TINY_MODEL, **over})))
+    return str(path)
+
+
+@pytest.mark.parametrize("over, message", [({"search_size": 48}, "search_size 48 \\(student 64\\)"),
+                                           ({"template_factor": 2.5}, "template_factor 2.5 \\(student 2.0\\)")])
+def test_a_teacher_with_other_crops_is_refused_before_any_step(tmp_path, over, message):
+    cfg = tiny_config(tmp_path / "run", steps=2, ntc={"steps": 0},
+                      distill={"teacher": _tiny_teacher(tmp_path / "t.pt", **over)})
+    with pytest.raises(ConfigError, match=message):
+        load_teacher(cfg.distill, get_config("edge_patch").replace(**TINY_MODEL))
+    with pytest.raises(ConfigError, match="takes other crops"):
+        train(cfg)
+    assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_distillation_alone_pulls_the_student_towards_the_teacher(tmp_path):
+    # every ground-truth term off: the loss is the teacher's terms alone, so both must fall
+    cfg = tiny_config(tmp_path, steps=30, ntc={"steps": 0}, ce_weight=0.0, siou_weight=0.0, l1_weight=0.0,
+                      lr_drop_fraction=1.0,
+                      distill={"teacher": _tiny_teacher(tmp_path / "t.pt"), "score_weight": 1.0, "box_weight": 1.0})
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # what train_config.json holds reads back the same
+    train(cfg)
+    log = [r for r in read_log(tmp_path) if r["stage"] == 1]
+    for key, ratio in (("distill_kl", 0.5), ("distill_l1", 0.85)):
+        first, last = sum(r[key] for r in log[:5]) / 5, sum(r[key] for r in log[-5:]) / 5
+        assert last < ratio * first, (key, first, last)
 
 
 DDP_SCRIPT = """

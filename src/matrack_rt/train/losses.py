@@ -26,6 +26,19 @@ def score_ce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return -(target * F.log_softmax(logits.flatten(1), dim=1)).sum(1)
 
 
+def score_distill_kl(student_logits: torch.Tensor, teacher_logits: torch.Tensor, temperature: float = 1.0
+                     ) -> torch.Tensor:
+    """KL(teacher || student) of the two softmaxes over score-map positions at ``temperature``, times
+    temperature squared (Hinton et al.: the gradient's scale then does not depend on it), per sample (B,).
+
+    Ours (not the paper's): a student trained against a teacher's score maps, as MixFormerV2 distils its
+    light trackers, learns where the teacher puts mass on distractors as well as on the target."""
+    t = float(temperature)
+    log_p_student = F.log_softmax(student_logits.flatten(1) / t, dim=1)
+    log_p_teacher = F.log_softmax(teacher_logits.flatten(1) / t, dim=1)
+    return (log_p_teacher.exp() * (log_p_teacher - log_p_student)).sum(1) * t * t
+
+
 def presence_loss(logits: torch.Tensor, box: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     """Mean binary CE of the score logit the runtime thresholds (its sigmoid is the score): 1 at the true
     centre cell where the target is visible, 0 at the highest cell where it is not.

@@ -33,7 +33,8 @@ from ..session import cpuinfo_field
 from .data import JitterConfig, PairDataset, ShardedSampler
 from .prune import prune_head, prune_mlp, pruned_config
 from .losses import (
-    box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, presence_loss, score_ce, siou_loss,
+    box_iou_cxcywh, boxes_at_center, decode_argmax, gaussian_target, presence_loss, score_ce, score_distill_kl,
+    siou_loss,
 )
 from .sources import build_source
 
@@ -53,6 +54,67 @@ class NTCStageConfig:
     batch_size: int = 32
     negative_probability: float = 0.5
     iou_threshold: float = 0.5  # label 1 when the predicted box has IoU >= this with the truth
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """A frozen teacher's predictions as further stage-1 targets (ours; README deviation 30).
+
+    ``teacher`` is a matrack-rt checkpoint whose model takes the same crops as the trained one (template and
+    search size and factor); ``score_weight`` weighs the KL of the score-map softmaxes at ``temperature``
+    (every sample, the target-absent crops too: where the teacher puts its mass there is what it knows about
+    distractors), ``box_weight`` the L1 between the two models' boxes read at the true centre cell (visible
+    samples). The ground-truth terms stay as they are."""
+
+    teacher: str
+    score_weight: float = 1.0
+    box_weight: float = 0.0
+    temperature: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.teacher, str) or not self.teacher:
+            raise ConfigError(f"[distill] teacher must be a checkpoint path, got {self.teacher!r}")
+        for key in ("score_weight", "box_weight", "temperature"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(f"[distill] {key} must be a finite number >= 0, got {v!r}")
+        if not self.temperature > 0:
+            raise ConfigError(f"[distill] temperature must be > 0, got {self.temperature!r}")
+
+
+# the configuration fields that fix what a crop holds: a teacher must agree on every one
+CROP_FIELDS = ("template_size", "search_size", "template_factor", "search_factor")
+
+
+def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack:
+    """The frozen teacher in eval mode (no dropout, no Gumbel noise in its gates), refused with the fields that
+    differ when its crops are not the student's."""
+    ckpt = read_checkpoint(dcfg.teacher)
+    tcfg = MATrackConfig.from_dict(ckpt["config"])
+    differ = [f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in CROP_FIELDS
+              if getattr(tcfg, k) != getattr(student, k)]
+    if differ:
+        raise ConfigError(f"[distill] teacher {dcfg.teacher} takes other crops than the trained model: "
+                          f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}")
+    teacher = MATrack(tcfg)
+    teacher.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    return teacher.eval()
+
+
+def distill_loss(out: dict, teacher_out: dict, batch: dict, dcfg: DistillConfig) -> tuple[torch.Tensor, dict]:
+    """The [distill] terms (DistillConfig) of one batch and their values for the log."""
+    kl = score_distill_kl(out["score_logits"].float(), teacher_out["score_logits"].float(), dcfg.temperature).mean()
+    loss, parts = dcfg.score_weight * kl, {"distill_kl": kl.item()}
+    if dcfg.box_weight:
+        vis, box = batch["visible"], batch["box"]
+        mine = boxes_at_center(box, out["size_map"].float(), out["offset_map"].float())
+        theirs = boxes_at_center(box, teacher_out["size_map"].float(), teacher_out["offset_map"].float())
+        l1 = ((mine - theirs).abs().sum(1) * vis).sum() / vis.sum().clamp(min=1)
+        loss = loss + dcfg.box_weight * l1
+        parts["distill_l1"] = l1.item()
+    return loss, parts
 
 
 @dataclass(frozen=True)
@@ -100,6 +162,7 @@ class TrainConfig:
     sources: tuple[SourceConfig, ...] = (SourceConfig("synthetic", 3.0), SourceConfig("still", 1.0))
     jitter: JitterConfig = JitterConfig()
     ntc: NTCStageConfig = NTCStageConfig()
+    distill: DistillConfig | None = None
 
     def __post_init__(self) -> None:
         if self.steps < 0 or self.batch_size < 1 or not self.lr > 0:
@@ -133,6 +196,8 @@ class TrainConfig:
                 d["jitter"] = JitterConfig(**d["jitter"])
             if "ntc" in d:
                 d["ntc"] = NTCStageConfig(**d["ntc"])
+            if d.get("distill") is not None:
+                d["distill"] = DistillConfig(**d["distill"])
             return cls(**d)
         except TypeError as exc:
             raise ConfigError(f"bad training config: {exc}") from exc
@@ -486,6 +551,7 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
         net = PredictView(model)  # what DDP wraps: prediction with logits
         if world > 1:
             net = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+        teacher = load_teacher(cfg.distill, mcfg).to(device) if cfg.distill else None
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
         t0, done0 = time.time(), done
@@ -499,6 +565,11 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 pred = net(batch["template_static"], batch["template_dynamic"], batch["search"])
             loss, parts = stage1_loss(pred, batch, cfg, world)
+            if teacher is not None:
+                with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                    teacher_pred = teacher.predict(batch["template_static"], batch["template_dynamic"], batch["search"])
+                extra, extra_parts = distill_loss(pred, teacher_pred, batch, cfg.distill)
+                loss, parts = loss + extra, {**parts, **extra_parts}
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
