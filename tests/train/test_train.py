@@ -405,6 +405,13 @@ def test_shipped_training_configs_parse(path):
 
     stem = get_config(cfg.model).stem
     assert bool(cfg.stem_weights) == (stem != "patch")  # a pretrained stem always names its weights
+    if cfg.distill is not None:  # a committed teacher that takes the trained model's crops
+        import dataclasses
+
+        teacher = path.parents[1] / cfg.distill.teacher
+        assert teacher.is_file(), teacher
+        mcfg = get_config(cfg.model).replace(**cfg.model_overrides)
+        load_teacher(dataclasses.replace(cfg.distill, teacher=str(teacher)), mcfg)
 
 
 def test_edge_real_resumes_from_the_committed_checkpoint_path():
