@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 import signal
@@ -10,13 +11,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from matrack_rt.errors import ConfigError  # noqa: E402
-from matrack_rt.model import load_checkpoint, read_checkpoint  # noqa: E402
-from matrack_rt.train import TrainConfig, train  # noqa: E402
 from matrack_rt.config import get_config  # noqa: E402
-from matrack_rt.model import MATrack, save_checkpoint  # noqa: E402
+from matrack_rt.errors import ConfigError  # noqa: E402
+from matrack_rt.model import MATrack, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
+from matrack_rt.train import TrainConfig, train  # noqa: E402
 from matrack_rt.train.losses import gaussian_target, presence_loss, score_ce, score_distill_kl, siou_loss  # noqa: E402
-from matrack_rt.train.trainer import DistillConfig, cpu_flags, load_teacher, stage1_loss, use_bf16  # noqa: E402
+from matrack_rt.train.trainer import cpu_flags, load_teacher, stage1_loss, use_bf16  # noqa: E402
 
 TINY_MODEL = {"search_size": 64, "template_size": 32, "embed_dim": 32, "depth": 2, "num_heads": 2,
               "mhb_heads": 2, "aktg_hidden": 8, "head_channels": [16, 8, 8, 8], "ntc_dim": 16}
@@ -401,13 +401,10 @@ def test_a_stop_signal_ends_the_run_with_a_checkpoint_at_the_step_reached(tmp_pa
 def test_shipped_training_configs_parse(path):
     cfg = TrainConfig.load(path)
     assert cfg.steps > 0 and cfg.sources
-    from matrack_rt.config import get_config
 
     stem = get_config(cfg.model).stem
     assert bool(cfg.stem_weights) == (stem != "patch")  # a pretrained stem always names its weights
     if cfg.distill is not None:  # a committed teacher that takes the trained model's crops
-        import dataclasses
-
         teacher = path.parents[1] / cfg.distill.teacher
         assert teacher.is_file(), teacher
         mcfg = get_config(cfg.model).replace(**cfg.model_overrides)

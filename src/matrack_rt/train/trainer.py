@@ -26,7 +26,7 @@ from torch import nn
 
 from ..config import MATrackConfig, get_config
 from ..errors import ConfigError
-from ..model import MATrack, load_pretrained_vit, read_checkpoint, save_checkpoint
+from ..model import MATrack, load_checkpoint, load_pretrained_vit, read_checkpoint, save_checkpoint
 from ..model.layers import sample_pos_table
 from ..model.matrack import ConfidenceView, PredictView
 from ..session import cpuinfo_field
@@ -56,6 +56,12 @@ class NTCStageConfig:
     iou_threshold: float = 0.5  # label 1 when the predicted box has IoU >= this with the truth
 
 
+def _check_weight(name: str, v: Any) -> None:
+    """A loss weight (or temperature) as a config file may give it: a finite number >= 0, not a bool."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+
+
 @dataclass(frozen=True)
 class DistillConfig:
     """A frozen teacher's predictions as further stage-1 targets (ours; README deviation 30).
@@ -75,9 +81,7 @@ class DistillConfig:
         if not isinstance(self.teacher, str) or not self.teacher:
             raise ConfigError(f"[distill] teacher must be a checkpoint path, got {self.teacher!r}")
         for key in ("score_weight", "box_weight", "temperature"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ConfigError(f"[distill] {key} must be a finite number >= 0, got {v!r}")
+            _check_weight(f"[distill] {key}", getattr(self, key))
         if not self.temperature > 0:
             raise ConfigError(f"[distill] temperature must be > 0, got {self.temperature!r}")
 
@@ -89,18 +93,14 @@ CROP_FIELDS = ("template_size", "search_size", "template_factor", "search_factor
 def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack:
     """The frozen teacher in eval mode (no dropout, no Gumbel noise in its gates), refused with the fields that
     differ when its crops are not the student's."""
-    ckpt = read_checkpoint(dcfg.teacher)
-    tcfg = MATrackConfig.from_dict(ckpt["config"])
+    teacher = load_checkpoint(dcfg.teacher)  # eval mode; fp16 compact weights load into fp32 parameters
+    tcfg = teacher.config
     differ = [f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in CROP_FIELDS
               if getattr(tcfg, k) != getattr(student, k)]
     if differ:
         raise ConfigError(f"[distill] teacher {dcfg.teacher} takes other crops than the trained model: "
                           f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}")
-    teacher = MATrack(tcfg)
-    teacher.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
-    for p in teacher.parameters():
-        p.requires_grad_(False)
-    return teacher.eval()
+    return teacher.requires_grad_(False)
 
 
 def distill_loss(out: dict, teacher_out: dict, batch: dict, dcfg: DistillConfig) -> tuple[torch.Tensor, dict]:
@@ -172,9 +172,7 @@ class TrainConfig:
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
         for key in ("ce_weight", "siou_weight", "l1_weight", "presence_weight"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ConfigError(f"{key} must be a finite number >= 0, got {v!r}")
+            _check_weight(key, getattr(self, key))
         if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
             raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
                               f"{self.stem_lr_scale}, {self.time_budget_minutes}")
