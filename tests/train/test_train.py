@@ -47,6 +47,33 @@ def test_training_smoke_loss_falls_and_both_stages_run(tmp_path):
     assert not model.training and model.config.search_size == 64
 
 
+def test_snapshots_are_kept_and_their_average_resumes_into_the_ntc_stage(tmp_path):
+    from matrack_rt.train.trainer import average_checkpoints
+
+    run = tmp_path / "run"
+    train(tiny_config(run, steps=12, snapshot_every=4, ntc={"steps": 0}))
+    snaps = sorted(run.glob("snap_*.pt"), key=lambda p: int(p.stem.split("_")[1]))
+    assert [p.name for p in snaps] == ["snap_4.pt", "snap_8.pt", "snap_12.pt"]
+    cks = [read_checkpoint(p) for p in snaps]
+    assert [(c["stage"], c["step"]) for c in cks] == [(1, 4), (1, 8), (1, 12)]
+    key = next(k for k, v in cks[0]["state_dict"].items() if v.is_floating_point() and v.numel() > 1)
+    assert not torch.equal(cks[0]["state_dict"][key], cks[2]["state_dict"][key])  # the weights moved between them
+    avg = average_checkpoints(snaps, tmp_path / "swa.pt")
+    ck = read_checkpoint(avg)
+    expected = torch.stack([c["state_dict"][key].float() for c in cks]).mean(0)
+    assert torch.allclose(ck["state_dict"][key].float(), expected, atol=2e-3)
+    assert (ck["stage"], ck["step"]) == (1, 12)  # the last snapshot's point: stage 1 is done at steps = 12
+    ntc_only = tmp_path / "ntc"
+    train(tiny_config(ntc_only, steps=12, resume_from=str(avg), ntc={"steps": 2, "batch_size": 8}))
+    log = read_log(ntc_only)
+    assert [r["stage"] for r in log] == [2, 2] and (ntc_only / "final.pt").is_file()
+
+
+def test_no_snapshots_by_default(tmp_path):
+    train(tiny_config(tmp_path, steps=4, ntc={"steps": 0}))
+    assert not list(tmp_path.glob("snap_*.pt"))
+
+
 def test_resume_continues_from_the_checkpoint(tmp_path):
     cfg = tiny_config(tmp_path, steps=12, ntc={"steps": 0})
     train(cfg, max_steps=10)  # killed after 10 steps (checkpoint at 10)
@@ -60,7 +87,9 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                                           ({"lerning_rate": 1}, "unknown"), ({"model": "huge"}, "unknown configuration"),
                                           ({"presence_weight": -1.0}, "presence_weight must be a finite number >= 0"),
                                           ({"presence_weight": float("nan")}, "presence_weight"),
-                                          ({"ce_weight": True}, "ce_weight")])
+                                          ({"ce_weight": True}, "ce_weight"),
+                                          ({"checkpoint_every": 0}, "checkpoint_every >= 1"),
+                                          ({"snapshot_every": -1}, "snapshot_every >= 0")])
 def test_bad_training_config(tmp_path, bad, message):
     with pytest.raises(ConfigError, match=message):
         tiny_config(tmp_path, **bad)

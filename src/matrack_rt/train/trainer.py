@@ -139,6 +139,9 @@ class TrainConfig:
     num_workers: int = 1
     seed: int = 0
     checkpoint_every: int = 100
+    # Every N stage-1 steps (0: never) a compact copy of the weights, snap_<step>.pt, is kept beside last.pt, so
+    # the tail of a run can be averaged (``--average``; SWA, session 38's rule 24) without a watcher on last.pt.
+    snapshot_every: int = 0
     log_every: int = 10
     ce_weight: float = 2.0
     siou_weight: float = 2.0
@@ -173,6 +176,9 @@ class TrainConfig:
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
         for key in ("ce_weight", "siou_weight", "l1_weight", "presence_weight"):
             _check_weight(key, getattr(self, key))
+        if self.checkpoint_every < 1 or self.snapshot_every < 0:
+            raise ConfigError(f"checkpoint_every >= 1 and snapshot_every >= 0 required, got "
+                              f"{self.checkpoint_every}, {self.snapshot_every}")
         if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
             raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
                               f"{self.stem_lr_scale}, {self.time_budget_minutes}")
@@ -580,6 +586,9 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
                         "sec_per_step": (time.time() - t0) / (done - done0), **parts})
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
+            if cfg.snapshot_every and step % cfg.snapshot_every == 0 and rank == 0:
+                state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+                _write_compact(out / f"snap_{step}.pt", model.config.to_dict(), state, 1, step)
         if step < cfg.steps:
             save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
             return out / "last.pt", model
