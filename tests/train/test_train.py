@@ -63,6 +63,8 @@ def test_snapshots_are_kept_and_their_average_resumes_into_the_ntc_stage(tmp_pat
     expected = torch.stack([c["state_dict"][key].float() for c in cks]).mean(0)
     assert torch.allclose(ck["state_dict"][key].float(), expected, atol=2e-3)
     assert (ck["stage"], ck["step"]) == (1, 12)  # the last snapshot's point: stage 1 is done at steps = 12
+    end = read_checkpoint(run / "stage1.pt")  # the end of stage 1 carries the same point, so it can be averaged last
+    assert (end["stage"], end["step"]) == (1, 12) and torch.equal(end["state_dict"][key].half(), cks[2]["state_dict"][key])
     ntc_only = tmp_path / "ntc"
     train(tiny_config(ntc_only, steps=12, resume_from=str(avg), ntc={"steps": 2, "batch_size": 8}))
     log = read_log(ntc_only)

@@ -595,7 +595,7 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
         stage, step, opt_state = 2, 0, None
         for p in model.ntc.parameters():
             p.requires_grad_(True)
-        save("stage1.pt")
+        save("stage1.pt", stage=1, step=cfg.steps)  # its resume point: averaged last, the run goes on to the NTC stage
         save("last.pt", stage=2, step=0)
 
     # --- stage 2: NTC only, the rest frozen (DESIGN.md section 2) ---------------------------------
