@@ -71,6 +71,42 @@ def test_snapshots_are_kept_and_their_average_resumes_into_the_ntc_stage(tmp_pat
     assert [r["stage"] for r in log] == [2, 2] and (ntc_only / "final.pt").is_file()
 
 
+def test_tail_average_in_the_run_is_what_the_stage_trains_the_ntc_on(tmp_path):
+    from matrack_rt.train.trainer import average_checkpoints
+
+    run = tmp_path / "run"
+    final = train(tiny_config(run, steps=14, snapshot_every=4, tail_average_from=5, ntc={"steps": 2, "batch_size": 8}))
+    log = read_log(run)
+    assert [r["tail_average"] for r in log if "tail_average" in r] == [[8, 12, 14]]  # 4 is before the tail; 14 the end
+    snaps = [run / f"snap_{s}.pt" for s in (8, 12, 14)]
+    by_hand = read_checkpoint(average_checkpoints(snaps, tmp_path / "swa.pt"))
+    end, result = read_checkpoint(snaps[-1])["state_dict"], read_checkpoint(run / "stage1.pt")["state_dict"]
+    key = next(k for k, v in end.items() if v.is_floating_point() and v.numel() > 1 and not k.startswith("ntc."))
+    assert not torch.allclose(end[key].float(), by_hand["state_dict"][key].float())  # the average is not the end point
+    assert torch.allclose(result[key].float(), by_hand["state_dict"][key].float(), atol=1e-3)
+    frozen = load_checkpoint(final).state_dict()  # the NTC stage changed nothing but the NTC
+    assert torch.allclose(frozen[key].float(), by_hand["state_dict"][key].float(), atol=1e-3)
+    assert [r["step"] for r in log if r["stage"] == 2] == [1, 2]
+
+
+def test_tail_average_refuses_a_run_whose_snapshots_are_gone(tmp_path):
+    cfg = tiny_config(tmp_path, steps=12, snapshot_every=4, tail_average_from=4, ntc={"steps": 0})
+    train(cfg, max_steps=9)
+    (tmp_path / "snap_4.pt").unlink()
+    with pytest.raises(ConfigError, match=r"snapshots \['snap_4.pt'\] are not in"):
+        train(cfg)  # refused on resume, before any step, not at the end of the stage
+    assert read_checkpoint(tmp_path / "last.pt")["step"] == 9  # nothing overwritten
+
+
+@pytest.mark.parametrize("start, every, end, expected", [(5, 4, 12, [8, 12]), (4, 4, 12, [4, 8, 12]),
+                                                         (76000, 300, 77300, [76200, 76500, 76800, 77100]),
+                                                         (13, 4, 12, [])])
+def test_tail_snapshot_steps(start, every, end, expected):
+    from matrack_rt.train.trainer import tail_snapshot_steps
+
+    assert tail_snapshot_steps(start, every, end) == expected
+
+
 def test_no_snapshots_by_default(tmp_path):
     train(tiny_config(tmp_path, steps=4, ntc={"steps": 0}))
     assert not list(tmp_path.glob("snap_*.pt"))
@@ -91,7 +127,11 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                                           ({"presence_weight": float("nan")}, "presence_weight"),
                                           ({"ce_weight": True}, "ce_weight"),
                                           ({"checkpoint_every": 0}, "checkpoint_every >= 1"),
-                                          ({"snapshot_every": -1}, "snapshot_every >= 0")])
+                                          ({"snapshot_every": -1}, "snapshot_every >= 0"),
+                                          ({"tail_average_from": 10}, "needs snapshot_every >= 1"),
+                                          ({"tail_average_from": 21, "snapshot_every": 5}, "before steps"),
+                                          ({"tail_average_from": 20, "steps": 20, "snapshot_every": 5}, "two points"),
+                                          ({"tail_average_from": -5, "snapshot_every": 5}, "tail_average_from = -5")])
 def test_bad_training_config(tmp_path, bad, message):
     with pytest.raises(ConfigError, match=message):
         tiny_config(tmp_path, **bad)

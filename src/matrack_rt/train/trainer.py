@@ -142,6 +142,10 @@ class TrainConfig:
     # Every N stage-1 steps (0: never) a compact copy of the weights, snap_<step>.pt, is kept beside last.pt, so
     # the tail of a run can be averaged (``--average``; SWA, session 38's rule 24) without a watcher on last.pt.
     snapshot_every: int = 0
+    # Tail averaging in the run itself (SWA; 0: off): stage 1's result, which the NTC stage trains on and final.pt
+    # holds, is the uniform average of this run's snapshots at steps >= N and of its end point (kept as
+    # snap_<steps>.pt too), what `--average` of those files gives by hand (session 38's swa6).
+    tail_average_from: int = 0
     log_every: int = 10
     ce_weight: float = 2.0
     siou_weight: float = 2.0
@@ -179,6 +183,14 @@ class TrainConfig:
         if self.checkpoint_every < 1 or self.snapshot_every < 0:
             raise ConfigError(f"checkpoint_every >= 1 and snapshot_every >= 0 required, got "
                               f"{self.checkpoint_every}, {self.snapshot_every}")
+        if self.tail_average_from:
+            every = self.snapshot_every
+            if every < 1 or self.tail_average_from < 1 or not tail_snapshot_steps(self.tail_average_from, every,
+                                                                                    self.steps - 1):
+                raise ConfigError(
+                    f"tail_average_from = {self.tail_average_from} needs snapshot_every >= 1 and a snapshot step at or "
+                    f"after it and before steps (two points to average), got snapshot_every = {every}, "
+                    f"steps = {self.steps}")
         if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
             raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
                               f"{self.stem_lr_scale}, {self.time_budget_minutes}")
@@ -315,6 +327,28 @@ def _write_compact(dst: str | Path, config: dict, state: dict, stage: int, step:
     torch.save({"config": config, "state_dict": state, "stage": stage, "step": step}, tmp)
     tmp.replace(dst)  # atomic, as save_checkpoint
     return dst
+
+
+def tail_snapshot_steps(start: int, every: int, end: int) -> list[int]:
+    """The snapshot steps a tail average from ``start`` to ``end`` takes: the multiples of ``every`` in
+    [start, end] (snapshots are kept at absolute multiples of ``snapshot_every``)."""
+    first = -(-start // every) * every
+    return list(range(first, end + 1, every))
+
+
+def _tail_snapshots(out: Path, cfg: TrainConfig, upto: int) -> list[Path]:
+    """The snapshot files of ``cfg``'s tail average kept so far (steps <= ``upto``; at ``upto == steps`` the end
+    point too); a missing one (a run moved without them) is an error before any further step, not at the end of
+    the stage."""
+    steps = tail_snapshot_steps(cfg.tail_average_from, cfg.snapshot_every, upto)
+    if upto == cfg.steps and steps[-1:] != [cfg.steps]:
+        steps.append(cfg.steps)
+    paths = [out / f"snap_{s}.pt" for s in steps]
+    missing = [p.name for p in paths if not p.is_file()]
+    if missing:
+        raise ConfigError(f"tail_average_from = {cfg.tail_average_from}: snapshots {missing} are not in {out}; copy "
+                          "them back or raise tail_average_from past them")
+    return paths
 
 
 def average_checkpoints(sources: list[str | Path], dst: str | Path) -> Path:
@@ -558,6 +592,8 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
         teacher = load_teacher(cfg.distill, mcfg).to(device) if cfg.distill else None
         model.train()
         batches = _loader(cfg, mcfg, cfg.jitter, cfg.batch_size, rank, world, step, cfg.seed)
+        if cfg.tail_average_from:
+            _tail_snapshots(out, cfg, step)
         t0, done0 = time.time(), done
         while step < cfg.steps and done < budget and not _should_stop(deadline, stop, world, device):
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor,
@@ -586,12 +622,24 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
                         "sec_per_step": (time.time() - t0) / (done - done0), **parts})
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
-            if cfg.snapshot_every and step % cfg.snapshot_every == 0 and rank == 0:
+            keep_end = cfg.tail_average_from and step == cfg.steps  # the tail average's last point
+            if cfg.snapshot_every and (step % cfg.snapshot_every == 0 or keep_end) and rank == 0:
                 state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
                 _write_compact(out / f"snap_{step}.pt", model.config.to_dict(), state, 1, step)
         if step < cfg.steps:
             save("last.pt", stage=1, step=step, optimizer=opt.state_dict())
             return out / "last.pt", model
+        if cfg.tail_average_from:  # SWA: the average of the tail's snapshots replaces the end point
+            tail = out / "tail_average.pt"
+            if world > 1:
+                dist.barrier()  # rank 0 wrote the snapshots
+            if rank == 0:
+                members = _tail_snapshots(out, cfg, cfg.steps)
+                average_checkpoints(members, tail)
+                report({"stage": 1, "step": cfg.steps, "tail_average": [int(p.stem.split("_")[1]) for p in members]})
+            if world > 1:
+                dist.barrier()
+            model.load_state_dict(read_checkpoint(tail)["state_dict"])
         stage, step, opt_state = 2, 0, None
         for p in model.ntc.parameters():
             p.requires_grad_(True)
