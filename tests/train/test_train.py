@@ -75,8 +75,11 @@ def test_tail_average_in_the_run_is_what_the_stage_trains_the_ntc_on(tmp_path):
     from matrack_rt.train.trainer import average_checkpoints
 
     run = tmp_path / "run"
-    final = train(tiny_config(run, steps=14, snapshot_every=4, tail_average_from=5, ntc={"steps": 2, "batch_size": 8}))
+    final = train(tiny_config(run, steps=14, snapshot_every=4, tail_average_from=5, lr_cycle_steps=4,
+                              lr_cycle_low_steps=1, ntc={"steps": 2, "batch_size": 8}))
     log = read_log(run)
+    lr = {r["step"]: r["lr"] for r in log if r["stage"] == 1 and "lr" in r}
+    assert [lr[s] for s in (3, 4, 5, 8, 9)] == pytest.approx([1e-3, 1e-4, 1e-3, 1e-4, 1e-3])  # each snapshot ends low
     assert [r["tail_average"] for r in log if "tail_average" in r] == [[8, 12, 14]]  # 4 is before the tail; 14 the end
     snaps = [run / f"snap_{s}.pt" for s in (8, 12, 14)]
     by_hand = read_checkpoint(average_checkpoints(snaps, tmp_path / "swa.pt"))
@@ -131,7 +134,10 @@ def test_resume_continues_from_the_checkpoint(tmp_path):
                                           ({"tail_average_from": 10}, "needs snapshot_every >= 1"),
                                           ({"tail_average_from": 21, "snapshot_every": 5}, "before steps"),
                                           ({"tail_average_from": 20, "steps": 20, "snapshot_every": 5}, "two points"),
-                                          ({"tail_average_from": -5, "snapshot_every": 5}, "tail_average_from = -5")])
+                                          ({"tail_average_from": -5, "snapshot_every": 5}, "tail_average_from = -5"),
+                                          ({"lr_cycle_steps": 10}, "0 < lr_cycle_low_steps < lr_cycle_steps"),
+                                          ({"lr_cycle_steps": 10, "lr_cycle_low_steps": 10}, "lr_cycle_low_steps"),
+                                          ({"lr_cycle_low_steps": 3}, "lr_cycle_low_steps")])
 def test_bad_training_config(tmp_path, bad, message):
     with pytest.raises(ConfigError, match=message):
         tiny_config(tmp_path, **bad)
@@ -368,6 +374,17 @@ def test_lr_schedule(step, warm_from, expected):
     from matrack_rt.train.trainer import _lr_at
 
     assert _lr_at(1.0, step, 100, 4, 0.8, 0.1, warm_from) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("step, expected", [
+    (0, 1.0), (6, 1.0), (7, 0.1), (9, 0.1),     # cycle 10, the last 3 updates low: those ending at 8, 9, 10
+    (10, 1.0), (16, 1.0), (17, 0.1), (19, 0.1),  # the next cycle, the same
+    (80, 0.1), (84, 0.1),                        # after the drop at 0.8 x 100 every update is low
+])
+def test_cyclic_lr_schedule_ends_every_cycle_low(step, expected):
+    from matrack_rt.train.trainer import _lr_at
+
+    assert _lr_at(1.0, step, 100, 0, 0.8, 0.1, 0, 10, 3) == pytest.approx(expected)
 
 
 @pytest.mark.parametrize("requested, device, flags, expected", [

@@ -146,6 +146,11 @@ class TrainConfig:
     # holds, is the uniform average of this run's snapshots at steps >= N and of its end point (kept as
     # snap_<steps>.pt too), what `--average` of those files gives by hand (session 38's swa6).
     tail_average_from: int = 0
+    # Cyclic rate for the tail average (0: off): in every cycle of lr_cycle_steps (absolute step multiples, as
+    # the snapshots) the last lr_cycle_low_steps run at lr * lr_drop_factor, so with snapshot_every equal to the
+    # cycle each averaged point ends in a low-rate tail (Izmailov et al.'s cyclical SWA; session 38's rule 26).
+    lr_cycle_steps: int = 0
+    lr_cycle_low_steps: int = 0
     log_every: int = 10
     ce_weight: float = 2.0
     siou_weight: float = 2.0
@@ -191,6 +196,10 @@ class TrainConfig:
                     f"tail_average_from = {self.tail_average_from} needs snapshot_every >= 1 and a snapshot step at or "
                     f"after it and before steps (two points to average), got snapshot_every = {every}, "
                     f"steps = {self.steps}")
+        if self.lr_cycle_steps or self.lr_cycle_low_steps:
+            if not 0 < self.lr_cycle_low_steps < self.lr_cycle_steps:
+                raise ConfigError(f"0 < lr_cycle_low_steps < lr_cycle_steps required, got {self.lr_cycle_low_steps}, "
+                                  f"{self.lr_cycle_steps}")
         if not self.stem_lr_scale > 0 or self.time_budget_minutes < 0:
             raise ConfigError(f"stem_lr_scale > 0 and time_budget_minutes >= 0 required, got "
                               f"{self.stem_lr_scale}, {self.time_budget_minutes}")
@@ -377,11 +386,15 @@ def average_checkpoints(sources: list[str | Path], dst: str | Path) -> Path:
 
 
 def _lr_at(cfg_lr: float, step: int, total: int, warmup: int, drop_at: float, factor: float,
-           warm_from: int = 0) -> float:
+           warm_from: int = 0, cycle: int = 0, cycle_low: int = 0) -> float:
     """Step schedule with a linear warm-up over ``warmup`` steps counted from ``warm_from``: 0 for a
     fresh run, the resume step when a stage resumes without optimizer state (a compact checkpoint), since
     a new AdamW has no moment estimates and a full-size first step would undo what was learned."""
-    lr = cfg_lr * (factor if step >= int(drop_at * total) else 1.0)
+    # the update taken at ``step`` ends at step + 1: in a cycle it is low when that end is among the cycle's last
+    # ``cycle_low`` (a snapshot at a multiple of the cycle is then taken at a low phase's end)
+    in_cycle = (step + 1) % cycle or cycle if cycle else 0
+    low = step >= int(drop_at * total) or in_cycle > cycle - cycle_low
+    lr = cfg_lr * (factor if low else 1.0)
     if warmup and step - warm_from < warmup:
         lr *= (step - warm_from + 1) / warmup
     return lr
@@ -597,7 +610,7 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
         t0, done0 = time.time(), done
         while step < cfg.steps and done < budget and not _should_stop(deadline, stop, world, device):
             lr = _lr_at(cfg.lr, step, cfg.steps, cfg.warmup_steps, cfg.lr_drop_fraction, cfg.lr_drop_factor,
-                        warm_from)
+                        warm_from, cfg.lr_cycle_steps, cfg.lr_cycle_low_steps)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             batch = on_device(next(batches))
