@@ -345,15 +345,15 @@ def tail_snapshot_steps(start: int, every: int, end: int) -> list[int]:
     return list(range(first, end + 1, every))
 
 
-def _tail_snapshots(out: Path, cfg: TrainConfig, upto: int) -> list[Path]:
-    """The snapshot files of ``cfg``'s tail average kept so far (steps <= ``upto``; at ``upto == steps`` the end
-    point too); a missing one (a run moved without them) is an error before any further step, not at the end of
-    the stage."""
+def _tail_snapshots(out: Path, cfg: TrainConfig, upto: int) -> dict[int, Path]:
+    """The snapshot files of ``cfg``'s tail average kept so far, by step (steps <= ``upto``; at ``upto == steps``
+    the end point too); a missing one (a run moved without them) is an error before any further step, not at the
+    end of the stage."""
     steps = tail_snapshot_steps(cfg.tail_average_from, cfg.snapshot_every, upto)
     if upto == cfg.steps and steps[-1:] != [cfg.steps]:
         steps.append(cfg.steps)
-    paths = [out / f"snap_{s}.pt" for s in steps]
-    missing = [p.name for p in paths if not p.is_file()]
+    paths = {s: out / f"snap_{s}.pt" for s in steps}
+    missing = [p.name for p in paths.values() if not p.is_file()]
     if missing:
         raise ConfigError(f"tail_average_from = {cfg.tail_average_from}: snapshots {missing} are not in {out}; copy "
                           "them back or raise tail_average_from past them")
@@ -648,8 +648,8 @@ def _run_training(cfg: TrainConfig, max_steps: int | None, stop: StopRequest) ->
                 dist.barrier()  # rank 0 wrote the snapshots
             if rank == 0:
                 members = _tail_snapshots(out, cfg, cfg.steps)
-                average_checkpoints(members, tail)
-                report({"stage": 1, "step": cfg.steps, "tail_average": [int(p.stem.split("_")[1]) for p in members]})
+                average_checkpoints(list(members.values()), tail)
+                report({"stage": 1, "step": cfg.steps, "tail_average": list(members)})
             if world > 1:
                 dist.barrier()
             model.load_state_dict(read_checkpoint(tail)["state_dict"])
