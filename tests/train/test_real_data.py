@@ -326,3 +326,91 @@ def test_every_source_probability_is_checked_where_it_enters(kind, option, value
     root = {"stamps": str(stamp_root), "still": None, "otb": str(_one_otb_sequence(tmp_path))}[kind]
     with pytest.raises(DatasetError, match=option):
         build_source(kind, root, **{option: value})
+
+
+def _moving_sequence(tmp_path, n: int = 12, step: float = 4.0):
+    """Frames on disk and a box moving ``step`` px right per frame, so an earlier box names its frame."""
+    from matrack_rt.eval.datasets import Sequence
+
+    frames = []
+    for i in range(n):
+        f = tmp_path / f"{i:04d}.jpg"
+        cv2.imwrite(str(f), np.full((60, 80, 3), 90, np.uint8))
+        frames.append(str(f))
+    gt = np.array([[5 + step * i, 20, 10, 10] for i in range(n)], np.float64)
+    return Sequence("moving", frames, gt, np.ones(n, bool))
+
+
+@pytest.mark.parametrize("probability, max_gap", [(0.0, 3), (1.0, 1), (1.0, 3)])
+def test_sequence_source_names_a_box_up_to_max_gap_frames_from_the_search_frame(tmp_path, probability, max_gap):
+    from matrack_rt.train.sources import SequenceSource
+
+    seq = _moving_sequence(tmp_path)
+    src = SequenceSource([seq], max_gap=4, tracked_probability=probability, tracked_max_gap=max_gap)
+    plain = SequenceSource([seq], max_gap=4)
+    for seed in range(8):
+        views, before = src.sample(np.random.default_rng(seed)), plain.sample(np.random.default_rng(seed))
+        for v, b in zip(views, before):  # the views do not depend on the option (drawn after them)
+            np.testing.assert_array_equal(v[1], b[1])
+        if not probability:
+            assert [len(v) for v in views] == [3, 3, 3]
+            continue
+        assert len(views[2]) == 5 and views[2][3] is None  # no decoy from real sequences
+        frames_apart = abs(views[2][4][0] - views[2][1][0]) / 4.0
+        assert 1 <= frames_apart <= max_gap
+
+
+@pytest.mark.parametrize("option, value", [("tracked_probability", 1.5), ("tracked_max_gap", 0),
+                                           ("tracked_max_gap", 2.0)])
+def test_sequence_source_rejects_bad_tracked_options(tmp_path, option, value):
+    from matrack_rt.train.sources import SequenceSource
+
+    with pytest.raises(DatasetError, match=option):
+        SequenceSource([_moving_sequence(tmp_path, 3)], **{option: value})
+
+
+@pytest.mark.parametrize("decoy_probability", [0.0, 1.0])
+def test_synthetic_source_names_the_box_of_the_frame_before_the_search_frame(decoy_probability):
+    src = build_source("synthetic", look_alike_probability=1.0, decoy_probability=decoy_probability,
+                       tracked_probability=1.0)
+    named = decoys = 0
+    for seed in range(6):
+        views = src.sample(np.random.default_rng(seed))
+        if len(views[2]) < 5:  # the target was hidden the frame before: nothing to name
+            continue
+        named += 1
+        box, previous = views[2][1], views[2][4]
+        decoys += views[2][3] is not None  # kept beside the box (a decoy in view, when asked for)
+        # one frame of motion (a few px at the synthetic speeds), not a jump across the frame
+        assert np.abs((previous[:2] + previous[2:] / 2) - (box[:2] + box[2:] / 2)).max() < 25
+    assert named >= 3
+    assert (decoys > 0) == bool(decoy_probability)
+
+
+@pytest.mark.parametrize("previous_xy, negative", [
+    ((40.0, 40.0), False),  # a tracked crop: centred on the earlier box
+    ((40.0, 40.0), True),   # a target-absent crop wins: centred on the decoy
+])
+def test_tracked_crops_centre_on_the_previous_box(previous_xy, negative):
+    from matrack_rt.config import get_config
+    from matrack_rt.train.data import JitterConfig, make_sample
+
+    cfg = get_config("edge").replace(search_min_side=16)
+    jit = JitterConfig(search_scale=0, search_center=0, flip_probability=0, blur_probability=0, color_jitter=0,
+                       negative_probability=1.0 if negative else 0.0)
+    frame = np.zeros((200, 200, 3), np.uint8)
+    frame[38:43, 38:43] = 255   # something bright at the previous place (40, 40)
+    frame[118:123, 118:123] = 128  # the decoy at (120, 120)
+    box = np.array([42.5, 37.5, 5.0, 5.0])  # the target now, 5 px right of its previous place (region: 20 px)
+    previous = np.array([previous_xy[0] - 2.5, previous_xy[1] - 2.5, 5.0, 5.0])
+    s = make_sample([(frame, box, True)] * 2 + [(frame, box, True, np.array([120.0, 120.0]), previous)], cfg, jit,
+                    np.random.default_rng(0))
+    search = s["search"].numpy()
+    c = cfg.search_size // 2
+    centre = search[c - 2:c + 2, c - 2:c + 2].mean()
+    if negative:
+        assert 100 < centre < 160  # the decoy
+    else:
+        assert centre > 200  # the previous place, with at most the small tracked jitter
+        cx = float(s["box"][0])
+        assert 0.5 < cx < 1.0 and bool(s["visible"])  # the target lies right of the centre, labelled there

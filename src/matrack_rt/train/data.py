@@ -66,17 +66,32 @@ def _safe_box(box: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return np.array([w / 4, h / 4, w / 8, h / 8])
 
 
+# A tracked crop (ours, session 40) is centred on the target's box a frame or a few earlier, as the tracker
+# centres its region on the last box, so the target sits where its own motion put it and the background
+# around its last place is what the region shows. Only the tracker's own box error is added: scale and
+# centre jitter much smaller than OSTrack's (0.25, 3), whose offsets (up to 1.5 target sides) are
+# uniform rather than the motion a real sequence has.
+TRACKED_SCALE_JITTER = 0.05
+TRACKED_CENTER_JITTER = 0.5
+
+
 def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: np.random.Generator) -> dict:
-    (fs, bs, _), (fd, bd, _), (fx, bx, visible, *decoy) = views
+    (fs, bs, _), (fd, bd, _), (fx, bx, visible, *extra) = views
+    decoy = extra[0] if extra else None
+    previous = extra[1] if len(extra) > 1 else None
     bs, bd = _safe_box(bs, fs), _safe_box(bd, fd)
     negative = rng.random() < jit.negative_probability
     ref = _safe_box(bx, fx)
-    if negative and decoy:  # centre the search crop on the decoy, the region sized as for the target
-        ref = np.array([decoy[0][0] - ref[2] / 2, decoy[0][1] - ref[3] / 2, ref[2], ref[3]])
+    search_scale, search_center = jit.search_scale, jit.search_center
+    if negative and decoy is not None:  # centre the search crop on the decoy, the region sized as for the target
+        ref = np.array([decoy[0] - ref[2] / 2, decoy[1] - ref[3] / 2, ref[2], ref[3]])
     elif negative:  # centre the search crop on a random place of the frame instead of the target
         h, w = fx.shape[:2]
         side = np.sqrt(ref[2] * ref[3])
         ref = np.array([rng.uniform(0, w - side), rng.uniform(0, h - side), ref[2], ref[3]])
+    elif previous is not None:  # a tracked crop (above)
+        ref = _safe_box(np.asarray(previous, np.float64), fx)
+        search_scale, search_center = TRACKED_SCALE_JITTER, TRACKED_CENTER_JITTER
     # drawn only when enabled, so configs without wide crops keep their sample streams
     widen = 1.0
     if jit.wide_probability and rng.random() < jit.wide_probability:
@@ -87,8 +102,8 @@ def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: n
          jit.template_center),
         (fd, bd, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
          jit.template_center),
-        (fx, ref, cfg.search_size, cfg.search_factor * widen, round(cfg.search_min_side * widen), jit.search_scale,
-         jit.search_center * widen),
+        (fx, ref, cfg.search_size, cfg.search_factor * widen, round(cfg.search_min_side * widen), search_scale,
+         search_center * widen),
     ):
         info = crop_info(_jittered_box(box, sj, cj, rng), factor, size, min_side)
         img = crop(frame, info)

@@ -4,7 +4,9 @@ views, as trackers use COCO), and tracking datasets (GOT-10k, LaSOT, TrackingNet
 A source's ``sample(rng)`` returns three ``(frame, box, visible)`` views: the static template, the
 dynamic template and the search frame, boxes in frame pixels (x, y, w, h). The search view may carry a
 fourth element, a decoy: a frame point (x, y) where something looks like the target, on which a
-target-absent search crop is then centred (``data.make_sample``) instead of a random place.
+target-absent search crop is then centred (``data.make_sample``) instead of a random place; and a fifth,
+the target's box a frame or a few before the search frame (the fourth is then None when there is no
+decoy), on which the search crop is centred as the tracker centres it on the last box (a tracked crop).
 """
 
 from __future__ import annotations
@@ -21,7 +23,20 @@ from ..eval.datasets import Sequence, load_dataset
 from ..lowlight import apply_low_light, sample_low_light
 from ..synth import TRAIN_SEEDS, Scene, SceneConfig, background_canvas, make_look_alike
 
-View = tuple[np.ndarray, np.ndarray, bool]  # the search view may add a decoy point (module docstring)
+View = tuple[np.ndarray, np.ndarray, bool]  # the search view may add a decoy point and a previous box (docstring)
+
+
+def with_previous_box(view: tuple, previous: np.ndarray) -> tuple:
+    """The search ``view`` with the target's earlier box as its fifth element (decoy kept, else None)."""
+    decoy = view[3] if len(view) > 3 else None
+    return (*view[:3], decoy, previous)
+
+
+def _check_tracked(probability, max_gap) -> tuple[float, int]:
+    p = _check_probability("tracked_probability", probability)
+    if isinstance(max_gap, bool) or not isinstance(max_gap, int) or max_gap < 1:
+        raise DatasetError(f"tracked_max_gap must be an int >= 1 (frames), got {max_gap!r}")
+    return p, max_gap
 
 
 def _check_probability(name: str, value) -> float:
@@ -62,13 +77,15 @@ class SyntheticSource:
     a look-alike, or the background patch a camouflaged target's texture came from), so that a
     target-absent crop is centred on it: DaSiamRPN's distractor-aware hard negatives (ours, session 23:
     the held-out failures are walks onto such decoys at scores of 0.8-0.94, and random-place negatives
-    seldom show one)."""
+    seldom show one). With ``tracked_probability`` the search view also carries the target's box one frame
+    before it (:func:`with_previous_box`; None while the target was hidden then)."""
 
     def __init__(self, width: int = 320, height: int = 240, max_gap: int = 30,
                  look_alike_probability: float = 0.0,
                  look_alike_near: tuple[float, float] | list[float] = (1.0, 2.5),
-                 decoy_probability: float = 0.0) -> None:
+                 decoy_probability: float = 0.0, tracked_probability: float = 0.0) -> None:
         self.look_alike_probability = _check_probability("look_alike_probability", look_alike_probability)
+        self.tracked_probability, _ = _check_tracked(tracked_probability, 1)
         self.decoy_probability = _check_probability("decoy_probability", decoy_probability)
         near = tuple(look_alike_near) if isinstance(look_alike_near, (tuple, list)) else ()
         if (len(near) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in near)
@@ -83,11 +100,16 @@ class SyntheticSource:
         seed = int(rng.integers(TRAIN_SEEDS.start, TRAIN_SEEDS.stop))
         scene = Scene(seed, self.cfg, "train")
         look_alike = rng.random() < self.look_alike_probability
+        # drawn only when enabled, so configs without tracked crops keep their sample streams
+        tracked = bool(self.tracked_probability) and rng.random() < self.tracked_probability
+        previous = None
         views: list[View] = []
         for k in range(3):
             for _ in range(40):  # advance until the target is (mostly) visible for templates
                 if k:
-                    for _ in range(int(rng.integers(1, self.max_gap // 2 + 1))):
+                    for i in range(int(rng.integers(1, self.max_gap // 2 + 1)), 0, -1):
+                        if k == 2 and tracked and i == 1:  # the box the frame before the search frame
+                            _, previous, _ = scene.render()
                         scene.step()
                 frame, box, vis = scene.render()
                 need = 0.9 if k < 2 else 0.0
@@ -104,6 +126,8 @@ class SyntheticSource:
                     views[2] = (*views[2], decoys[int(rng.integers(len(decoys)))])
             if k == 0 and look_alike:  # after the static template, whose loop may re-centre the target
                 place_look_alike_beside(scene, rng, self.look_alike_near)
+        if tracked and previous is not None and np.isfinite(previous).all():
+            views[2] = with_previous_box(views[2], previous)
         return views
 
 
@@ -132,16 +156,29 @@ class SequenceSource:
     """Triplets from real sequences (GOT-10k, LaSOT, TrackingNet, or any reader of eval.datasets).
 
     Frames are at most ``max_gap`` apart (OSTrack uses 200); day footage is darkened by the
-    low-light model with probability ``night_probability`` (the paper adds night datasets instead).
+    low-light model with probability ``night_probability`` (the paper adds night datasets instead). With
+    ``tracked_probability`` the search view also carries the target's box 1 to ``tracked_max_gap`` frames
+    before it (after it when the sequence starts there; :func:`with_previous_box`), for a tracked crop.
     """
 
-    def __init__(self, sequences: list[Sequence], max_gap: int = 200, night_probability: float = 0.5) -> None:
+    def __init__(self, sequences: list[Sequence], max_gap: int = 200, night_probability: float = 0.5,
+                 tracked_probability: float = 0.0, tracked_max_gap: int = 3) -> None:
         usable = [s for s in sequences if len(s.frames) >= 2]
         if not usable:
             raise DatasetError("SequenceSource needs at least one sequence with 2 or more frames")
         self.sequences = usable
         self.max_gap = max_gap
         self.night_probability = _check_probability("night_probability", night_probability)
+        self.tracked_probability, self.tracked_max_gap = _check_tracked(tracked_probability, tracked_max_gap)
+
+    def _previous_box(self, seq: Sequence, i: int, rng: np.random.Generator) -> np.ndarray | None:
+        """The valid box ``d`` frames before frame ``i`` (d drawn in 1..tracked_max_gap), else after it."""
+        d = int(rng.integers(1, self.tracked_max_gap + 1))
+        valid = seq.valid_mask()
+        for j in (i - d, i + d):
+            if 0 <= j < len(seq.frames) and valid[j]:
+                return seq.ground_truth[j].astype(np.float64)
+        return None
 
     def sample(self, rng: np.random.Generator) -> list[View]:
         for _ in range(50):
@@ -162,6 +199,11 @@ class SequenceSource:
                 if night:
                     frame = apply_low_light(frame, night, rng)
                 views.append((frame, seq.ground_truth[i].astype(np.float64), bool(seq.valid_mask()[i])))
+            # drawn only when enabled, after every other draw, so configs without tracked crops keep their streams
+            if self.tracked_probability and rng.random() < self.tracked_probability:
+                previous = self._previous_box(seq, idx[2], rng)
+                if previous is not None:
+                    views[2] = with_previous_box(views[2], previous)
             return views
         raise DatasetError("no sequence with a valid ground-truth box found")
 
