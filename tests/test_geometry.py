@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from matrack_rt.geometry import (
-    clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, scan_centres,
+    clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
+    scan_centres, update_velocity,
 )
 
 
@@ -138,3 +139,25 @@ def test_scan_centres_cover_the_frame(width, height, side, overlap):
 def test_scan_centres_rejects(side, overlap):
     with pytest.raises(ValueError):
         scan_centres(480, 360, side, overlap)
+
+
+@pytest.mark.parametrize("velocity, old, new, frames, expected", [
+    ((0, 0), (0, 0, 10, 10), (4, -2, 10, 10), 1, (2, -1)),     # half the old estimate, half the step
+    ((4, 0), (0, 0, 10, 10), (4, 0, 10, 10), 1, (4, 0)),       # a steady motion stays
+    ((0, 0), (0, 0, 10, 10), (12, 0, 10, 10), 3, (2, 0)),      # a step over 3 frames (2 of them lost): 4 per frame
+    ((0, 0), (0, 0, 10, 10), (2, 2, 14, 14), 1, (2, 2)),       # the centre moves (5, 5) -> (9, 9), not the corner
+    ((0, 0), (0, 0, 10, 10), (60, 80, 10, 10), 1, (6, 8)),     # a 100 px jump: capped at one side (10) per frame
+])
+def test_update_velocity(velocity, old, new, frames, expected):
+    np.testing.assert_allclose(update_velocity(np.array(velocity, float), old, new, frames), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("lost_frames, coast, expected", [
+    (0, 5, (10, 20, 8, 6)),    # tracking: the box itself
+    (1, 0, (10, 20, 8, 6)),    # coasting off
+    (1, 5, (16, 16, 8, 6)),    # 2 frames since it was found: 2 x (3, -2)
+    (3, 5, (22, 12, 8, 6)),
+    (9, 5, (25, 10, 8, 6)),    # at most 5 frames' worth
+])
+def test_coasted_box(lost_frames, coast, expected):
+    np.testing.assert_allclose(coasted_box((10, 20, 8, 6), np.array([3.0, -2.0]), lost_frames, coast), expected)

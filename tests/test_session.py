@@ -218,6 +218,8 @@ GROWTH, MAX, DELAY = (f"matrack_rt.lost_search_{k}" for k in ("growth", "max_sca
     (LostSearch(1.25, 2.0, 0).to_props(), LostSearch(1.25, 2.0, 0)),  # what export writes, read back
     (LostSearch(1.5, 3.0, 10, 0.3).to_props(), LostSearch(1.5, 3.0, 10, 0.3)),
     (LostSearch(1.5, 3.0, 10, 0.3, 20).to_props(), LostSearch(1.5, 3.0, 10, 0.3, 20)),
+    (LostSearch(1.5, 3.0, 10, 0.3, 0, 5).to_props(), LostSearch(1.5, 3.0, 10, 0.3, 0, 5)),
+    ({GROWTH: "1.5", MAX: "3.0", DELAY: "3", "matrack_rt.lost_search_coast": "-1"}, "coast must be"),
     ({GROWTH: "1.5", MAX: "3.0", DELAY: "3", "matrack_rt.lost_search_scan": "-2"}, "scan must be"),
     ({GROWTH: "1.5", MAX: "3.0", DELAY: "3", "matrack_rt.lost_search_reacquire": "1.5"}, "reacquire must be"),
     ({GROWTH: "1.5", DELAY: "3"}, "lost_search_max_scale is missing"),

@@ -246,6 +246,45 @@ def test_lost_search_scan_needs_the_reacquire_score(rng):
     assert not r.ok and r.box == (60, 40, 20, 20)
 
 
+@pytest.mark.parametrize("coast, n_lost, frames_worth", [
+    (0, 2, 0),   # off: the region stays on the last box
+    (5, 1, 2),   # the frames since the box was found: the lost one and this one
+    (5, 3, 4),
+    (2, 3, 2),   # at most `coast` frames' worth
+])
+def test_lost_search_coast_moves_the_region_along_the_last_velocity(coast, n_lost, frames_worth, rng):
+    moved = (0.9, (1, 2), (0.25, 0.25), 0.9)   # centre (70, 50) -> (80, 40): velocity (5, -5) after one frame
+    found = (0.9, (1, 3), (0.25, 0.125), 0.9)
+    t = Tracker(ScriptedBackend([moved] + [GONE] * n_lost + [found]), hanning=False, lost_threshold=0.2,
+                template_updates=False, lost_search=LostSearch(coast=coast))
+    f = frame(rng, h=240, w=320)
+    t.init(f, (60, 40, 20, 20))
+    assert t.track(f).box == pytest.approx((70, 30, 20, 20))
+    lost = [t.track(f) for _ in range(n_lost)]
+    assert not any(r.ok for r in lost) and all(r.box == pytest.approx((70, 30, 20, 20)) for r in lost)  # held
+    r = t.track(f)
+    side = 80.0
+    cx, cy = 80 + 5 * frames_worth, 40 - 5 * frames_worth  # the region's centre
+    w, h = 0.25 * side, 0.125 * side
+    bx = cx - side / 2 + (3 + 0.5) / 4 * side
+    by = cy - side / 2 + (1 + 0.5) / 4 * side
+    assert r.ok
+    np.testing.assert_allclose(r.box, (bx - w / 2, by - h / 2, w, h), atol=1e-9)
+
+
+def test_lost_search_coast_velocity_counts_the_lost_frames(rng):
+    """Found again 30 px on after 2 lost frames: 10 px per frame, not 30, goes into the velocity."""
+    at = (0.9, CENTER, (0.25, 0.25), 0.9)   # the box centre stays (peak cell (2, 2) = the region's centre + 10 px)
+    t = Tracker(ScriptedBackend([GONE, GONE, at, GONE]), hanning=False, lost_threshold=0.2,
+                template_updates=False, lost_search=LostSearch(coast=1))
+    f = frame(rng, h=240, w=320)
+    t.init(f, (60, 40, 20, 20))
+    t.track(f), t.track(f)
+    r = t.track(f)  # the region (coasting at velocity 0) is the last box's: centre (70, 50) -> (80, 60)
+    assert r.ok and r.box == pytest.approx((70, 50, 20, 20))
+    assert t._state.velocity == pytest.approx((10 / 3 / 2, 10 / 3 / 2))  # (10, 10) over 3 frames, half of it
+
+
 def test_lost_search_defaults_to_the_metadata(rng):
     backend = ScriptedBackend([GONE])
     assert Tracker(backend).lost_search == LostSearch(1.0, 1.0, 0)
@@ -258,7 +297,8 @@ def test_lost_search_defaults_to_the_metadata(rng):
     ({"growth": 0.5}, "growth"), ({"max_scale": float("inf")}, "max_scale"), ({"growth": True}, "growth"),
     ({"delay": -1}, "delay"), ({"delay": 1.5}, "delay"),
     ({"reacquire": -0.1}, "reacquire"), ({"reacquire": 1.0}, "reacquire"), ({"reacquire": True}, "reacquire"),
-    ({"scan": -1}, "scan"), ({"scan": 2.5}, "scan"),
+    ({"scan": -1}, "scan"), ({"scan": 2.5}, "scan"), ({"coast": -1}, "coast"), ({"coast": 1.5}, "coast"),
+    ({"coast": True}, "coast"),
 ])
 def test_invalid_lost_search(kwargs, message):
     with pytest.raises(ConfigError, match=message):
@@ -271,7 +311,10 @@ def test_invalid_lost_search(kwargs, message):
     ("1.5,3,10,0.3", ",", LostSearch(1.5, 3.0, 10, 0.3)),
     ("1.5,3,10,0.3,20", ",", LostSearch(1.5, 3.0, 10, 0.3, 20)),
     ("1.5,3,10,0.3,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),
-    ("1.5,3,10,0.3,20,1", ",", "GROWTH,MAX_SCALE,DELAY"),
+    ("1.5,3,10,0.3,20,1", ",", LostSearch(1.5, 3.0, 10, 0.3, 20, 1)),
+    ("1.5,3,10,0.3,0,5", ",", LostSearch(1.5, 3.0, 10, 0.3, 0, 5)),
+    ("1.5,3,10,0.3,0,5,1", ",", "GROWTH,MAX_SCALE,DELAY"),
+    ("1.5,3,10,0.3,0,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),  # coast is a frame count
     ("1.5,3", ",", "GROWTH,MAX_SCALE,DELAY"),
     ("1.5:3:3", ",", "GROWTH,MAX_SCALE,DELAY"),  # the wrong separator
     ("1.5,3,2.5", ",", "GROWTH,MAX_SCALE,DELAY"),  # delay is a frame count
@@ -288,6 +331,7 @@ def test_lost_search_parse(text, sep, expected):
 @pytest.mark.parametrize("ls, text", [
     (LostSearch(), "1:1:0"), (LostSearch(1.5, 3.0, 10), "1.5:3:10"), (LostSearch(1.5, 3.0, 10, 0.3), "1.5:3:10:0.3"),
     (LostSearch(1.5, 3.0, 10, 0.0, 20), "1.5:3:10:0:20"), (LostSearch(1.5, 3.0, 10, 0.3, 20), "1.5:3:10:0.3:20"),
+    (LostSearch(1.5, 3.0, 10, 0.0, 0, 5), "1.5:3:10:0:0:5"), (LostSearch(coast=3), "1:1:0:0:0:3"),
 ])
 def test_lost_search_spec_reads_back(ls, text):
     assert ls.spec(":") == text

@@ -56,6 +56,34 @@ def lost_search_scale(lost_frames: int, growth: float, max_scale: float) -> floa
     return min(growth**n, max_scale)
 
 
+VELOCITY_MOMENTUM = 0.5  # weight of the old estimate: the last two or three displacements dominate
+
+
+def update_velocity(velocity: np.ndarray, old_box, new_box, frames: int = 1,
+                    momentum: float = VELOCITY_MOMENTUM) -> np.ndarray:
+    """The box centre's velocity (px per frame, an exponential average) after it moved from ``old_box``
+    to ``new_box`` over ``frames`` frames; at most one side of ``new_box`` per frame, since a larger step
+    is a jump onto something else rather than motion the search region could have followed."""
+    old, new = np.asarray(old_box, np.float64), np.asarray(new_box, np.float64)
+    step = ((new[:2] + new[2:] / 2) - (old[:2] + old[2:] / 2)) / max(frames, 1)
+    v = momentum * np.asarray(velocity, np.float64) + (1 - momentum) * step
+    side = math.sqrt(max(new[2] * new[3], 0.0))
+    speed = float(np.hypot(*v))
+    return v * (side / speed) if speed > side else v
+
+
+def coasted_box(box, velocity: np.ndarray, lost_frames: int, coast: int) -> np.ndarray:
+    """Where to centre the search region while the target is lost: ``box`` (the last one found) moved on
+    along ``velocity`` by the frames since it was found (``lost_frames`` + 1), at most ``coast`` frames'
+    worth; ``box`` itself while tracking (``lost_frames`` 0) and when ``coast`` is 0. A Kalman tracker's
+    prediction through an occlusion, with a constant velocity and no measurement."""
+    b = np.asarray(box, np.float64)
+    if lost_frames <= 0 or coast <= 0:
+        return b
+    shift = np.asarray(velocity, np.float64) * min(lost_frames + 1, coast)
+    return np.array([b[0] + shift[0], b[1] + shift[1], b[2], b[3]])
+
+
 def scan_centres(width: int, height: int, side: float, overlap: float = 0.25) -> list[tuple[float, float]]:
     """Centres of square regions of ``side`` px that tile a ``width`` x ``height`` frame row by row,
     neighbours overlapping by ``overlap`` of a side (one centre on an axis the side already covers).

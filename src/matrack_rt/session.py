@@ -36,18 +36,23 @@ class LostSearch:
     far-away peak is more often a look-alike than the target; 0 = the lost threshold alone). After
     ``scan`` lost frames (0 = never) the widest region steps across the whole frame instead, one
     region per frame (:func:`~matrack_rt.geometry.scan_centres`), so a target that left the frame
-    and came back elsewhere is found again (ours: DaSiamRPN's global search spread over frames). The
-    default searches only where the target was last seen."""
+    and came back elsewhere is found again (ours: DaSiamRPN's global search spread over frames). With
+    ``coast`` > 0 the region of a lost target moves on along the box's last velocity, up to ``coast``
+    frames' worth (:func:`~matrack_rt.geometry.coasted_box`; ours: a target that passes behind an
+    occluder comes out further along its path, often at the edge of a region left where it vanished,
+    where the Hanning window is near 0). The reported box stays where it was. The default searches only
+    where the target was last seen."""
 
     growth: float = 1.0
     max_scale: float = 1.0
     delay: int = 0
     reacquire: float = 0.0
     scan: int = 0
+    coast: int = 0
 
     KEYS = ("lost_search_growth", "lost_search_max_scale", "lost_search_delay")
     # optional keys: files exported before them have none (= 0)
-    REACQUIRE_KEY, SCAN_KEY = "lost_search_reacquire", "lost_search_scan"
+    REACQUIRE_KEY, SCAN_KEY, COAST_KEY = "lost_search_reacquire", "lost_search_scan", "lost_search_coast"
 
     def __post_init__(self) -> None:
         for name in ("growth", "max_scale"):
@@ -62,35 +67,41 @@ class LostSearch:
         if isinstance(self.scan, bool) or not isinstance(self.scan, int) or self.scan < 0:
             raise ConfigError(f"LostSearch.scan must be an int >= 0 (lost frames before the frame is scanned; "
                               f"0 = never), got {self.scan!r}")
+        if isinstance(self.coast, bool) or not isinstance(self.coast, int) or self.coast < 0:
+            raise ConfigError(f"LostSearch.coast must be an int >= 0 (frames the region of a lost target moves on "
+                              f"along its last velocity; 0 = it stays), got {self.coast!r}")
 
     @classmethod
     def parse(cls, text: str, sep: str = ",") -> LostSearch:
-        """``"GROWTH<sep>MAX_SCALE<sep>DELAY[<sep>REACQUIRE[<sep>SCAN]]"`` (command lines: ``1.5,3,3``,
-        ``1.5,3,3,0.3`` or ``1.5,3,3,0.3,20``; in a list, ``1.5:3:3``)."""
+        """``"GROWTH<sep>MAX_SCALE<sep>DELAY[<sep>REACQUIRE[<sep>SCAN[<sep>COAST]]]"`` (command lines:
+        ``1.5,3,3``, ``1.5,3,3,0.3``, ``1.5,3,3,0.3,20`` or ``1.5,3,3,0.3,0,5``; in a list, ``1.5:3:3``)."""
         try:
             parts = text.split(sep)
-            if len(parts) not in (3, 4, 5):
+            if len(parts) not in (3, 4, 5, 6):
                 raise ValueError(text)
             values = (float(parts[0]), float(parts[1]), int(parts[2]), *(float(v) for v in parts[3:4]),
                       *(int(v) for v in parts[4:]))
         except ValueError as exc:
-            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY[{sep}REACQUIRE[{sep}SCAN]] "
+            raise ConfigError(f"expected GROWTH{sep}MAX_SCALE{sep}DELAY[{sep}REACQUIRE[{sep}SCAN[{sep}COAST]]] "
                               f"(e.g. 1.5{sep}3{sep}3), got {text!r}") from exc
         return cls(*values)  # range checks in __post_init__
 
     def spec(self, sep: str = ":") -> str:
         """The text :meth:`parse` reads back (the optional fields only when they are set)."""
         parts = [f"{self.growth:g}", f"{self.max_scale:g}", str(self.delay)]
-        if self.reacquire or self.scan:
+        if self.reacquire or self.scan or self.coast:
             parts.append(f"{self.reacquire:g}")
-        if self.scan:
+        if self.scan or self.coast:
             parts.append(str(self.scan))
+        if self.coast:
+            parts.append(str(self.coast))
         return sep.join(parts)
 
     def to_props(self) -> dict[str, str]:
         props = {f"matrack_rt.{k}": repr(v) for k, v in zip(self.KEYS, (self.growth, self.max_scale, self.delay))}
         return props | {f"matrack_rt.{self.REACQUIRE_KEY}": repr(float(self.reacquire)),
-                        f"matrack_rt.{self.SCAN_KEY}": repr(int(self.scan))}
+                        f"matrack_rt.{self.SCAN_KEY}": repr(int(self.scan)),
+                        f"matrack_rt.{self.COAST_KEY}": repr(int(self.coast))}
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> LostSearch | None:
@@ -104,7 +115,8 @@ class LostSearch:
         try:
             return cls(float(props[keys[0]]), float(props[keys[1]]), int(props[keys[2]]),
                        float(props.get(f"matrack_rt.{cls.REACQUIRE_KEY}", "0")),
-                       int(props.get(f"matrack_rt.{cls.SCAN_KEY}", "0")))
+                       int(props.get(f"matrack_rt.{cls.SCAN_KEY}", "0")),
+                       int(props.get(f"matrack_rt.{cls.COAST_KEY}", "0")))
         except ConfigError as exc:
             raise ValueError(str(exc)) from exc
 

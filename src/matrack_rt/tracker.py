@@ -27,8 +27,8 @@ from .errors import (
     NotInitializedError,
 )
 from .geometry import (
-    CropInfo, clip_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale, rect_from_box,
-    scan_centres,
+    CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
+    rect_from_box, scan_centres, update_velocity,
 )
 from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
 
@@ -102,6 +102,7 @@ class _State:
     last_check: int  # frame of the last NTC run (or of init)
     frame_shape: tuple[int, int]
     lost_frames: int = 0  # consecutive frames with ok False: how far the search region has widened
+    velocity: tuple[float, float] = (0.0, 0.0)  # box centre px per frame, kept only when LostSearch.coast > 0
 
 
 def as_bgr_frame(frame) -> np.ndarray:
@@ -189,7 +190,8 @@ class Tracker:
             ``growth`` per lost frame up to ``max_scale`` times its side, so a target that moved on
             is found again (DaSiamRPN's local-to-global search); a peak in a widened region must
             also score above ``reacquire``; after ``scan`` lost frames the widest region visits a
-            grid over the frame, one place per frame. Default: the model's metadata, else
+            grid over the frame, one place per frame; with ``coast`` the region of a lost target moves
+            on along the box's last velocity for up to that many frames. Default: the model's metadata, else
             ``LostSearch()`` = search only where the target was last seen.
         clip_margin: px of the box kept inside the frame when clipping (OSTrack: 10).
     """
@@ -269,7 +271,8 @@ class Tracker:
         ls = self.lost_search
         scanning = ls.scan > 0 and st.lost_frames >= ls.scan
         widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
-        info = search_region(st.box, m, widen)
+        centre = coasted_box(st.box, np.array(st.velocity), st.lost_frames, ls.coast) if ls.coast else st.box
+        info = search_region(centre, m, widen)
         # the window stays on a widened region: measured on dev/ and a synthetic validation set,
         # dropping it there let look-alikes far from the last box win more often
         window = self.window
@@ -300,8 +303,11 @@ class Tracker:
             if low <= confidence <= high:
                 tokens, updated = candidate_tokens, True
             last_check = index
+        velocity = st.velocity
+        if ok and ls.coast:  # over the frames since the last box found, the lost ones included
+            velocity = tuple(update_velocity(np.array(st.velocity), st.box, new_box, st.lost_frames + 1))
         self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check,
-                              lost_frames=0 if ok else st.lost_frames + 1)
+                              lost_frames=0 if ok else st.lost_frames + 1, velocity=velocity)
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
         return self._last
 
