@@ -2,7 +2,7 @@
 """Choose a model's lost-target search from ``ntc_ablation.py --lost-searches --sweep-only`` reports on
 validation sets (ship_rule_session6.txt rule 1): the arm with the best mean AUC over the sets, among the
 arms whose score on the guard set (dev/ with restarts: the steadiest read) is within ``--tolerance`` of
-holding still (1:1:0). Prints the chosen arm (growth:max_scale:delay[:reacquire[:scan]]) and writes the table.
+holding still (1:1:0). Prints the chosen arm (growth:max_scale:delay[:reacquire[:scan[:coast]]]) and writes the table.
 ``--sweep lost_threshold --baseline T`` chooses the lost threshold the same way from ``--lost-thresholds``
 reports, the guard bounded by threshold T's score (session 14: the threshold had been chosen on dev/ one
 pass alone, where synthetic validation sets preferred a lower one by 3-5 points).

@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save-checkpoint", action="store_true", help="also write the checkpoint exported from")
     ap.add_argument("--lost-threshold", type=float, help="recommended lost-target score threshold to store")
     ap.add_argument("--lost-search", help="recommended lost-target search to store: "
-                                          "GROWTH,MAX_SCALE,DELAY[,REACQUIRE[,SCAN]] (matrack_rt.LostSearch)")
+                                          "GROWTH,MAX_SCALE,DELAY[,REACQUIRE[,SCAN[,COAST]]] (matrack_rt.LostSearch)")
     ap.add_argument("--update-band", help="NTC update band LOW,HIGH the graphs recommend (default: the config's)")
     args = ap.parse_args(argv)
 
