@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Protocol
@@ -102,7 +102,7 @@ class _State:
     last_check: int  # frame of the last NTC run (or of init)
     frame_shape: tuple[int, int]
     lost_frames: int = 0  # consecutive frames with ok False: how far the search region has widened
-    velocity: tuple[float, float] = (0.0, 0.0)  # box centre px per frame, kept only when LostSearch.coast > 0
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))  # centre px/frame, kept only when coasting
 
 
 def as_bgr_frame(frame) -> np.ndarray:
@@ -271,7 +271,7 @@ class Tracker:
         ls = self.lost_search
         scanning = ls.scan > 0 and st.lost_frames >= ls.scan
         widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
-        centre = coasted_box(st.box, np.array(st.velocity), st.lost_frames, ls.coast) if ls.coast else st.box
+        centre = coasted_box(st.box, st.velocity, st.lost_frames, ls.coast) if ls.coast else st.box
         info = search_region(centre, m, widen)
         # the window stays on a widened region: measured on dev/ and a synthetic validation set,
         # dropping it there let look-alikes far from the last box win more often
@@ -305,7 +305,7 @@ class Tracker:
             last_check = index
         velocity = st.velocity
         if ok and ls.coast:  # over the frames since the last box found, the lost ones included
-            velocity = tuple(update_velocity(np.array(st.velocity), st.box, new_box, st.lost_frames + 1))
+            velocity = update_velocity(st.velocity, st.box, new_box, st.lost_frames + 1)
         self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check,
                               lost_frames=0 if ok else st.lost_frames + 1, velocity=velocity)
         self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)

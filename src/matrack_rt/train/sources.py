@@ -32,13 +32,6 @@ def with_previous_box(view: tuple, previous: np.ndarray) -> tuple:
     return (*view[:3], decoy, previous)
 
 
-def _check_tracked(probability, max_gap) -> tuple[float, int]:
-    p = _check_probability("tracked_probability", probability)
-    if isinstance(max_gap, bool) or not isinstance(max_gap, int) or max_gap < 1:
-        raise DatasetError(f"tracked_max_gap must be an int >= 1 (frames), got {max_gap!r}")
-    return p, max_gap
-
-
 def _check_probability(name: str, value) -> float:
     """``value`` as a float if it is a number in [0, 1] (a bool is not), else DatasetError naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
@@ -85,7 +78,7 @@ class SyntheticSource:
                  look_alike_near: tuple[float, float] | list[float] = (1.0, 2.5),
                  decoy_probability: float = 0.0, tracked_probability: float = 0.0) -> None:
         self.look_alike_probability = _check_probability("look_alike_probability", look_alike_probability)
-        self.tracked_probability, _ = _check_tracked(tracked_probability, 1)
+        self.tracked_probability = _check_probability("tracked_probability", tracked_probability)
         self.decoy_probability = _check_probability("decoy_probability", decoy_probability)
         near = tuple(look_alike_near) if isinstance(look_alike_near, (tuple, list)) else ()
         if (len(near) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in near)
@@ -169,7 +162,10 @@ class SequenceSource:
         self.sequences = usable
         self.max_gap = max_gap
         self.night_probability = _check_probability("night_probability", night_probability)
-        self.tracked_probability, self.tracked_max_gap = _check_tracked(tracked_probability, tracked_max_gap)
+        self.tracked_probability = _check_probability("tracked_probability", tracked_probability)
+        if isinstance(tracked_max_gap, bool) or not isinstance(tracked_max_gap, int) or tracked_max_gap < 1:
+            raise DatasetError(f"tracked_max_gap must be an int >= 1 (frames), got {tracked_max_gap!r}")
+        self.tracked_max_gap = tracked_max_gap
 
     def _previous_box(self, seq: Sequence, i: int, rng: np.random.Generator) -> np.ndarray | None:
         """The valid box ``d`` frames before frame ``i`` (d drawn in 1..tracked_max_gap), else after it."""
