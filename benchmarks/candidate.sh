@@ -20,7 +20,10 @@
 # SHIPPED (default MATrack-edge-d3b-int8) names the shipped int8 file's rows the tables are paired against.
 # LOST_THRESHOLDS and LOST_SEARCHES (defaults below: session 17's lists; sessions 14-16 swept 0-0.3 and the
 # first eight searches) widen or narrow the two validation sweeps; LOST_SEARCHES must hold 1:1:0, the arm the
-# choice is bounded by. RECIPES (default "int8 int8gates") names the
+# choice is bounded by. INCUMBENT_THRESHOLD and INCUMBENT_SEARCH (default: none, the plain best mean) name the
+# shipped file's stored settings, kept unless another arm's validation mean beats them by more than INCUMBENT_MARGIN
+# (default 1.0; ship_rule_session41.txt rule 35); the incumbent search must be one of LOST_SEARCHES.
+# RECIPES (default "int8 int8gates") names the
 # int8 recipes written and tracked: int8 (every MatMul dynamic), int8gates (the AKTG's MatMuls fp32), int8pc
 # (every MatMul dynamic, one weight scale per output column; session 19). HELDOUT (default: none) names a
 # further synthetic set, e.g. data/synth_night_eval, tracked into RESULTS/heldout by every file and read by
@@ -49,6 +52,14 @@ searches=${LOST_SEARCHES:-1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.
 # choose_lost_search.py bounds the choice by the hold-still arm's score: without it the judge would stop after
 # the sweeps (session 28)
 [[ ",$searches," == *,1:1:0,* ]] || { echo "candidate.sh: LOST_SEARCHES must include the hold-still arm 1:1:0 (the chooser's baseline), got $searches" >&2; exit 2; }
+inc_thr=() inc_search=()
+if [ -n "${INCUMBENT_THRESHOLD:-}" ]; then  # the sweep's keys read 0.0, 0.1: the same float form
+  inc_thr=(--incumbent "$(python -c "print(float('$INCUMBENT_THRESHOLD'))")" --margin "${INCUMBENT_MARGIN:-1.0}")
+fi
+if [ -n "${INCUMBENT_SEARCH:-}" ]; then
+  [[ ",$searches," == *,$INCUMBENT_SEARCH,* ]] || { echo "candidate.sh: INCUMBENT_SEARCH $INCUMBENT_SEARCH must be one of LOST_SEARCHES ($searches)" >&2; exit 2; }
+  inc_search=(--incumbent "$INCUMBENT_SEARCH" --margin "${INCUMBENT_MARGIN:-1.0}")
+fi
 for d in data/dev_night data/synth_night_val data/synth_night_val2 "$synth" $heldout $(for sd in $seeds; do dark $sd; done); do
   [ -d $d ] || { echo "candidate.sh: $d is missing (see models/build_default.sh steps 2-3)" >&2; exit 2; }
 done
@@ -114,9 +125,9 @@ sweep_validation() {  # PREFIX NTC_ABLATION_ARGS...: the four validation sets, t
 sets() { echo devr5=$out/$1_devr5.json dark0=$out/$1_dark0.json synthval=$out/$1_synthval.json synthval2=$out/$1_synthval2.json; }
 sweep_validation lt --lost-thresholds ${LOST_THRESHOLDS:-0,0.1,0.2,0.3,0.4,0.5}
 thr=$(python benchmarks/choose_lost_search.py $(sets lt) --sweep lost_threshold \
-      --baseline "$(python -c "print(float('$dev_thr'))")" --table $out/lost_threshold.txt)  # sweep keys read 0.0, 0.1
+      --baseline "$(python -c "print(float('$dev_thr'))")" "${inc_thr[@]}" --table $out/lost_threshold.txt)  # sweep keys read 0.0, 0.1
 sweep_validation ls --lost-thresholds $thr --lost-searches $searches
-search=$(python benchmarks/choose_lost_search.py $(sets ls) --table $out/lost_search.txt)  # its table on stderr: the log
+search=$(python benchmarks/choose_lost_search.py $(sets ls) "${inc_search[@]}" --table $out/lost_search.txt)  # its table on stderr: the log
 echo "lost threshold $thr, lost search $search"
 python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \
   --update-band 0.3,0.8 --lost-search ${search//:/,}

@@ -6,9 +6,13 @@ holding still (1:1:0). Prints the chosen arm (growth:max_scale:delay[:reacquire[
 ``--sweep lost_threshold --baseline T`` chooses the lost threshold the same way from ``--lost-thresholds``
 reports, the guard bounded by threshold T's score (session 14: the threshold had been chosen on dev/ one
 pass alone, where synthetic validation sets preferred a lower one by 3-5 points).
+``--incumbent ARM --margin M`` (ship_rule_session41.txt rule 35) keeps ARM (the shipped file's stored setting)
+unless the best eligible arm's mean beats ARM's mean by more than M: an arg max over many arms whose means
+differ by less than one training run's replicate noise picks noise, and that choice had cost 5 points on dev/.
 
     python benchmarks/choose_lost_search.py devr5=a.json dark0=b.json synthval=c.json \
-        [--guard devr5] [--tolerance 1.0] [--sweep lost_search|lost_threshold] [--baseline ARM] [--table out.txt]
+        [--guard devr5] [--tolerance 1.0] [--sweep lost_search|lost_threshold] [--baseline ARM] \
+        [--incumbent ARM --margin 1.0] [--table out.txt]
 """
 
 from __future__ import annotations
@@ -21,19 +25,31 @@ from pathlib import Path
 HOLD_STILL = "1:1:0"
 
 
+def mean_auc(sweeps: dict[str, dict[str, float]], arm: str) -> float:
+    return sum(s[arm] for s in sweeps.values()) / len(sweeps)
+
+
 def choose_lost_search(sweeps: dict[str, dict[str, float]], guard: str, tolerance: float,
-                       baseline: str = HOLD_STILL) -> str:
+                       baseline: str = HOLD_STILL, incumbent: str | None = None, margin: float = 0.0) -> str:
     """``sweeps`` maps set name -> {arm: AUC}; every set must score the same arms, ``baseline`` (the arm
     the guard set bounds the choice by: hold-still for the search) among them. Ties go to the earlier arm
-    in the guard set's order."""
+    in the guard set's order. An ``incumbent`` arm within the guard's bound is kept unless the best
+    eligible arm's mean is more than ``margin`` above its own."""
     arms = list(sweeps[guard])
     if any(set(s) != set(arms) for s in sweeps.values()):
         raise ValueError(f"the sets score different arms: { {k: sorted(v) for k, v in sweeps.items()} }")
     if baseline not in arms:
         raise ValueError(f"the baseline arm {baseline} must be one of the arms, got {arms}")
+    if incumbent is not None and incumbent not in arms:
+        raise ValueError(f"the incumbent arm {incumbent} must be one of the arms, got {arms}")
+    if margin < 0:
+        raise ValueError(f"the margin must be >= 0, got {margin}")
     floor = sweeps[guard][baseline] - tolerance
     eligible = [a for a in arms if sweeps[guard][a] >= floor]
-    return max(eligible, key=lambda a: sum(s[a] for s in sweeps.values()) / len(sweeps))
+    best = max(eligible, key=lambda a: mean_auc(sweeps, a))
+    if incumbent in eligible and mean_auc(sweeps, best) - mean_auc(sweeps, incumbent) <= margin:
+        return incumbent
+    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="which sweep of the reports to choose from")
     ap.add_argument("--baseline", help=f"the arm the guard bounds the choice by (default {HOLD_STILL} for "
                     "lost_search; required for lost_threshold, e.g. the stored threshold)")
+    ap.add_argument("--incumbent", help="the arm kept unless beaten on the mean by more than --margin "
+                    "(the stored setting, e.g. 1.5:3:10 or 0.1)")
+    ap.add_argument("--margin", type=float, default=1.0, help="with --incumbent: the mean AUC gain "
+                    "another arm needs (default 1.0, rule 35)")
     ap.add_argument("--table", help="also write the table here")
     args = ap.parse_args(argv)
     if args.sweep == "lost_threshold" and args.baseline is None:
@@ -65,14 +85,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.guard not in sweeps:
         ap.error(f"--guard {args.guard!r} is not one of {sorted(sweeps)}")
     try:
-        chosen = choose_lost_search(sweeps, args.guard, args.tolerance, baseline)
+        chosen = choose_lost_search(sweeps, args.guard, args.tolerance, baseline, args.incumbent, args.margin)
     except ValueError as exc:
         ap.error(str(exc))
     names = list(sweeps)
     lines = [f"{arm} {' / '.join(names)} {[sweeps[n][arm] for n in names]} "
-             f"mean {sum(sweeps[n][arm] for n in names) / len(names):.2f}" for arm in sweeps[args.guard]]
+             f"mean {mean_auc(sweeps, arm):.2f}" for arm in sweeps[args.guard]]
     held = f"lost threshold {sorted(thresholds, key=str)}; " if args.sweep == "lost_search" else ""
-    lines.append(f"{held}guard {args.guard} within {args.tolerance:g} of {baseline}; chosen {chosen}")
+    kept = f"; incumbent {args.incumbent} unless beaten by > {args.margin:g}" if args.incumbent else ""
+    lines.append(f"{held}guard {args.guard} within {args.tolerance:g} of {baseline}{kept}; chosen {chosen}")
     if args.table:
         Path(args.table).write_text("\n".join(lines) + "\n")
     print("\n".join(lines[:-1]), file=sys.stderr)

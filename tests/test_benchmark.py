@@ -257,12 +257,31 @@ def test_choose_lost_search_keeps_the_guard_set_within_tolerance(guard_scores, c
     assert choose({"devr5": guard_scores, "dark0": other}, "devr5", 1.0) == chosen
 
 
+@pytest.mark.parametrize("guard_scores, incumbent, margin, chosen", [
+    # means: 1:1:0 45, 1.5:3:3 50, 1.5:3:10 47.25 (with the other set's scores below)
+    ({"1:1:0": 50.0, "1.5:3:3": 50.0, "1.5:3:10": 49.5}, "1.5:3:10", 3.0, "1.5:3:10"),  # best mean +2.75: kept
+    ({"1:1:0": 50.0, "1.5:3:3": 50.0, "1.5:3:10": 49.5}, "1.5:3:10", 2.5, "1.5:3:3"),   # beaten by more than 2.5
+    ({"1:1:0": 50.0, "1.5:3:3": 50.0, "1.5:3:10": 49.5}, "1.5:3:10", 0.0, "1.5:3:3"),   # margin 0: the plain best mean
+    ({"1:1:0": 50.0, "1.5:3:3": 50.0, "1.5:3:10": 48.0}, "1.5:3:10", 9.0, "1.5:3:3"),   # incumbent outside the guard: not kept
+    ({"1:1:0": 50.0, "1.5:3:3": 45.0, "1.5:3:10": 49.5}, "1:1:0", 3.0, "1:1:0"),        # 1.5:3:10 +2.25 over it: kept
+])
+def test_choose_lost_search_keeps_the_incumbent_unless_beaten_by_the_margin(guard_scores, incumbent, margin, chosen):
+    choose = _load_script("choose_lost_search").choose_lost_search
+    other = {"1:1:0": 40.0, "1.5:3:3": 50.0, "1.5:3:10": 45.0}
+    sweeps = {"devr5": guard_scores, "dark0": other}
+    assert choose(sweeps, "devr5", 1.0, incumbent=incumbent, margin=margin) == chosen
+
+
 def test_choose_lost_search_refuses_mismatched_sets():
     choose = _load_script("choose_lost_search").choose_lost_search
     with pytest.raises(ValueError, match="different arms"):
         choose({"a": {"1:1:0": 1.0}, "b": {"1:1:0": 1.0, "2:2:2": 1.0}}, "a", 1.0)
     with pytest.raises(ValueError, match="baseline arm 1:1:0"):
         choose({"a": {"2:2:2": 1.0}}, "a", 1.0)
+    with pytest.raises(ValueError, match="incumbent arm 2:2:2"):
+        choose({"a": {"1:1:0": 1.0}}, "a", 1.0, incumbent="2:2:2")
+    with pytest.raises(ValueError, match="margin must be >= 0"):
+        choose({"a": {"1:1:0": 1.0}}, "a", 1.0, incumbent="1:1:0", margin=-1.0)
 
 
 @pytest.mark.parametrize("guard, chosen", [
@@ -280,6 +299,11 @@ def test_choose_lost_threshold_from_the_threshold_sweeps(tmp_path, guard, chosen
         reports.append(f"{name}={path}")
     assert script.main([*reports, "--sweep", "lost_threshold", "--baseline", "0.3"]) == 0
     assert capsys.readouterr().out.strip() == chosen
+    # rule 35: the stored 0.3 kept unless beaten on the mean by more than the margin (a margin of 10 keeps it
+    # wherever the guard admits it: it is the baseline)
+    assert script.main([*reports, "--sweep", "lost_threshold", "--baseline", "0.3", "--incumbent", "0.3",
+                        "--margin", "10"]) == 0
+    assert capsys.readouterr().out.strip() == "0.3"
     with pytest.raises(SystemExit):  # a threshold choice needs the baseline it is bounded by
         script.main([*reports, "--sweep", "lost_threshold"])
     with pytest.raises(SystemExit):  # the search sweep is absent from these reports
@@ -536,6 +560,9 @@ def test_search_region_widens_the_trackers_region(micro_export, widen):
     ({"LOST_SEARCHES": "1.5:3:10,1.5:3:3"}, "must include the hold-still arm 1:1:0"),  # session 28's judge stopped there
     ({"LOST_SEARCHES": "1.5:3:10,1:1:0"}, "data/dev_night is missing"),
     ({"LOST_SEARCHES": "1:1:0:0.3:10"}, "must include the hold-still arm 1:1:0"),      # an arm that begins 1:1:0 is not it
+    ({"INCUMBENT_SEARCH": "1.5:3:9"}, "INCUMBENT_SEARCH 1.5:3:9 must be one of LOST_SEARCHES"),  # rule 35
+    ({"INCUMBENT_SEARCH": "1.5:3:10"}, "data/dev_night is missing"),                   # one of the default arms
+    ({"INCUMBENT_SEARCH": "1.5:3:1", "LOST_SEARCHES": "1:1:0,1.5:3:10"}, "must be one of LOST_SEARCHES"),  # not a prefix match
 ])
 def test_candidate_script_checks_its_arguments_first(tmp_path, env, message):
     run = subprocess.run(["bash", str(ROOT / "benchmarks" / "candidate.sh"), "ckpt.pt", "x"], cwd=tmp_path,
