@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -202,3 +203,56 @@ def test_report_against_pairs_each_sequence(tmp_path, capsys):
     assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--against", "Nobody"]) == 2
     err = capsys.readouterr().err
     assert "Nobody" in err and "FirstBox" in err
+
+
+def _shifted_copies(results: Path, shifts: dict[str, float]) -> None:
+    """Copies of FirstBox's result files with every box moved by ``shift`` px, one tracker folder each."""
+    first = results / "synthetic" / "FirstBox"
+    for name, shift in shifts.items():
+        (results / "synthetic" / name).mkdir()
+        for f in first.glob("*.txt"):
+            if not f.name.endswith("_time.txt"):
+                boxes = np.loadtxt(f, delimiter=",", ndmin=2)
+                boxes[:, :2] += shift
+                np.savetxt(results / "synthetic" / name / f.name, boxes, delimiter=",", fmt="%.3f")
+
+
+def test_report_pairs_the_mean_of_replicates_sequence_by_sequence(tmp_path, capsys):
+    root, results = tmp_path / "night", tmp_path / "results"
+    write_dataset(root, 3, 8, cfg=SMALL)
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--tracker", "static",
+                 "--results", str(results), "--quiet"]) == 0
+    _shifted_copies(results, {"SeedA": 2.0, "SeedB": 6.0, "Other": 1.0})
+    out = tmp_path / "t.json"
+    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), "--against", "FirstBox",
+                 "--replicates", "recipe=SeedA,SeedB", "--json", str(out)]) == 0
+    assert "recipe (mean of 2)" in capsys.readouterr().out
+    t = json.loads(out.read_text())
+    per = {n: {s["name"]: s["auc"] for s in t[n]["per_sequence"]} for n in ("FirstBox", "SeedA", "SeedB")}
+    diffs = [(per["SeedA"][k] + per["SeedB"][k]) / 2 - per["FirstBox"][k] for k in per["FirstBox"]]
+    d = t["recipe"]["paired"]
+    assert t["recipe"]["replicates"] == ["SeedA", "SeedB"] and d["against"] == "FirstBox"
+    assert d["mean"] == pytest.approx(np.mean(diffs)) and d["sem"] == pytest.approx(np.std(diffs, ddof=1) / np.sqrt(3))
+    # the mean of the runs' paired means, and between the two runs' own reads
+    assert d["mean"] == pytest.approx((t["SeedA"]["paired"]["mean"] + t["SeedB"]["paired"]["mean"]) / 2)
+    assert t["SeedB"]["paired"]["mean"] < d["mean"] < t["SeedA"]["paired"]["mean"] < 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--replicates", "recipe=SeedA,SeedB"], "needs --against"),
+    (["--against", "FirstBox", "--replicates", "recipe"], "expected NAME=TRACKER"),
+    (["--against", "FirstBox", "--replicates", "recipe=SeedA"], "two or more distinct trackers"),
+    (["--against", "FirstBox", "--replicates", "recipe=SeedA,SeedA"], "two or more distinct trackers"),
+    (["--against", "FirstBox", "--replicates", "recipe=SeedA,Nobody"], "missing: ['Nobody']"),
+    (["--against", "FirstBox", "--replicates", "recipe=SeedA,FirstBox"], "other than 'FirstBox'"),
+    (["--against", "FirstBox", "--replicates", "SeedB=SeedA,SeedB"], "is a tracker's of these results"),
+])
+def test_report_refuses_bad_replicates(tmp_path, capsys, args, message):
+    root, results = tmp_path / "night", tmp_path / "results"
+    write_dataset(root, 2, 6, cfg=SMALL)
+    assert main(["eval", "--dataset", "synthetic", "--root", str(root), "--tracker", "static",
+                 "--results", str(results), "--quiet"]) == 0
+    _shifted_copies(results, {"SeedA": 2.0, "SeedB": 6.0})
+    capsys.readouterr()
+    assert main(["report", str(results), "--dataset", "synthetic", "--root", str(root), *args]) == 2
+    assert message in capsys.readouterr().err

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .backends import ENGINES
-from .errors import MATrackError
+from .errors import DatasetError, MATrackError
 
 
 def _parse_box(text: str) -> tuple[float, float, float, float]:
@@ -114,14 +114,24 @@ def cmd_eval(args) -> int:
 def cmd_report(args) -> int:
     from .eval.runner import format_breakdown, format_paired, format_table, paired_against, report, save_plots
 
+    replicates = {}
+    for item in args.replicates or []:
+        name, sep, members = item.partition("=")
+        if not sep or not name or not members:
+            raise DatasetError(f"--replicates {item!r}: expected NAME=TRACKER,TRACKER[,...]")
+        replicates[name] = members.split(",")
+    if replicates and not args.against:
+        raise DatasetError("--replicates needs --against (the tracker each recipe's mean is paired with)")
     table = report(args.results, args.dataset, args.root, args.sequences, args.trackers, args.restarts)
-    paired = paired_against(table, args.against) if args.against else {}
+    paired = paired_against(table, args.against, replicates) if args.against else {}
     print(format_table(args.dataset, table))
     if args.per_sequence:
         print(format_breakdown(table))
     if paired:
         print(format_paired(args.against, paired))
         for name, d in paired.items():
+            if name in replicates:  # no table row of its own: its paired read and its members
+                table[name] = {"replicates": d["replicates"]}
             table[name]["paired"] = {"against": args.against, **d}
     if args.json:
         Path(args.json).write_text(json.dumps(
@@ -311,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--against", metavar="TRACKER",
                    help="also compare every tracker with this one, sequence by sequence on the same frames: mean "
                         "AUC difference, its standard error, wins / losses / ties")
+    p.add_argument("--replicates", action="append", metavar="NAME=A,B[,...]",
+                   help="with --against: also pair NAME, each sequence's AUC the mean over trackers A, B, ... "
+                        "(runs of one training recipe with other seeds); repeatable")
     p.add_argument("--plots", help="write success/precision PNGs to this folder (needs matplotlib)")
     p.set_defaults(func=cmd_report)
 

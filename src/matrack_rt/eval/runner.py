@@ -169,19 +169,35 @@ def format_table(dataset: str, table: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def paired_against(table: dict[str, dict], reference: str) -> dict[str, dict]:
+def paired_against(table: dict[str, dict], reference: str, replicates: dict[str, list[str]] | None = None
+                   ) -> dict[str, dict]:
     """Every other tracker of ``table`` against ``reference``, per-sequence AUC paired
-    (:func:`~matrack_rt.eval.metrics.paired_auc_difference`)."""
+    (:func:`~matrack_rt.eval.metrics.paired_auc_difference`). ``replicates`` maps a name to trackers that
+    are runs of one training recipe with other seeds: that name is paired too, with each sequence's AUC
+    the mean over its runs (one recipe's read; two runs of one recipe differed by up to 2 points a set,
+    ship_rule_session40.txt rule 34)."""
     if reference not in table:
         raise DatasetError(f"--against {reference!r}: no such tracker in these results; they hold {sorted(table)}")
     auc = {n: {s["name"]: s["auc"] for s in t["per_sequence"]} for n, t in table.items()}
-    return {n: paired_auc_difference(auc[n], auc[reference]) for n in sorted(table) if n != reference}
+    paired = {n: paired_auc_difference(auc[n], auc[reference]) for n in sorted(table) if n != reference}
+    for name, members in (replicates or {}).items():
+        if name in table:
+            raise DatasetError(f"replicates {name!r}: the name is a tracker's of these results; pick another")
+        missing = [m for m in members if m not in table]
+        if missing or len(members) < 2 or reference in members or len(set(members)) != len(members):
+            raise DatasetError(f"replicates {name!r}: expected two or more distinct trackers of these results other "
+                               f"than {reference!r}, got {members} (missing: {missing}; they hold {sorted(table)})")
+        pooled = {seq: float(np.mean([auc[m][seq] for m in members])) for seq in auc[members[0]]}
+        paired[name] = {**paired_auc_difference(pooled, auc[reference]), "replicates": list(members)}
+    return paired
 
 
 def format_paired(reference: str, paired: dict[str, dict]) -> str:
     """AUC difference (x100) against the reference: mean ± standard error, wins / losses / ties."""
     lines = [f"against {reference} (per-sequence AUC, paired)", f"{'Tracker':<30}{'dAUC':>7}{'±SE':>7}{'win/loss/tie':>14}"]
     for n, d in sorted(paired.items(), key=lambda kv: -kv[1]["mean"]):
+        if "replicates" in d:  # one recipe's runs, per sequence their mean
+            n = f"{n} (mean of {len(d['replicates'])})"
         lines.append(f"{n:<30}{100 * d['mean']:>+7.1f}{100 * d['sem']:>7.1f}{d['wins']:>6}/{d['losses']}/{d['ties']}")
     return "\n".join(lines)
 
