@@ -246,6 +246,7 @@ def test_report_pairs_the_mean_of_replicates_sequence_by_sequence(tmp_path, caps
     (["--against", "FirstBox", "--replicates", "recipe=SeedA,Nobody"], "missing: ['Nobody']"),
     (["--against", "FirstBox", "--replicates", "recipe=SeedA,FirstBox"], "other than 'FirstBox'"),
     (["--against", "FirstBox", "--replicates", "SeedB=SeedA,SeedB"], "is a tracker's of these results"),
+    (["--against", "FirstBox", "--replicates", "r=SeedA,SeedB", "--replicates", "r=SeedB,SeedA"], "given twice"),
 ])
 def test_report_refuses_bad_replicates(tmp_path, capsys, args, message):
     root, results = tmp_path / "night", tmp_path / "results"

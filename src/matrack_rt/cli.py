@@ -119,6 +119,8 @@ def cmd_report(args) -> int:
         name, sep, members = item.partition("=")
         if not sep or not name or not members:
             raise DatasetError(f"--replicates {item!r}: expected NAME=TRACKER,TRACKER[,...]")
+        if name in replicates:
+            raise DatasetError(f"--replicates {name!r} is given twice")
         replicates[name] = members.split(",")
     if replicates and not args.against:
         raise DatasetError("--replicates needs --against (the tracker each recipe's mean is paired with)")
