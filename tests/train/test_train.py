@@ -225,6 +225,8 @@ def test_score_distill_kl_table(student, teacher, temperature, expected):
     ({"teacher": ""}, "teacher must be a checkpoint path"), ({"score_weight": -1.0}, "score_weight"),
     ({"box_weight": float("nan")}, "box_weight"), ({"temperature": 0.0}, "temperature must be > 0"),
     ({"score_weight": True}, "score_weight"),
+    ({"teacher": []}, "list of distinct ones"), ({"teacher": ["a.pt", "a.pt"]}, "list of distinct ones"),
+    ({"teacher": ["a.pt", ""]}, "list of distinct ones"), ({"teacher": ["a.pt", 3]}, "list of distinct ones"),
 ])
 def test_bad_distill_config(tmp_path, bad, message):
     with pytest.raises(ConfigError, match=message):
@@ -249,12 +251,40 @@ def test_a_teacher_with_other_crops_is_refused_before_any_step(tmp_path, over, m
     assert not (tmp_path / "run" / "last.pt").exists()
 
 
-def test_distillation_alone_pulls_the_student_towards_the_teacher(tmp_path):
+def test_an_ensemble_of_teachers_averages_their_maps(tmp_path):
+    from matrack_rt.train.trainer import TeacherEnsemble
+
+    student = get_config("edge_patch").replace(**TINY_MODEL)
+    paths = [_tiny_teacher(tmp_path / "a.pt", seed=1), _tiny_teacher(tmp_path / "b.pt", seed=2)]
+    cfg = tiny_config(tmp_path / "run", distill={"teacher": paths})
+    assert cfg.distill.teacher == tuple(paths) and cfg.distill.teachers == tuple(paths)
+    ens = load_teacher(cfg.distill, student)
+    assert isinstance(ens, TeacherEnsemble) and len(ens.members) == 2 and not ens.training
+    assert not any(p.requires_grad for p in ens.parameters())
+    g = torch.Generator().manual_seed(7)  # fresh random crops
+    crops = [torch.randint(0, 256, (2, n, n, 3), generator=g, dtype=torch.uint8) for n in (32, 32, 64)]
+    with torch.no_grad():
+        mean = ens.predict(*crops)
+        each = [load_checkpoint(p).predict(*crops) for p in paths]
+    for key in ("score_logits", "size_map", "offset_map"):
+        torch.testing.assert_close(mean[key], (each[0][key] + each[1][key]) / 2)
+        assert not torch.allclose(each[0][key], each[1][key])  # two different teachers: the mean is not either
+    single = load_teacher(tiny_config(tmp_path / "one", distill={"teacher": paths[0]}).distill, student)
+    assert isinstance(single, MATrack)  # one path: the teacher itself, as before lists were read
+    odd = _tiny_teacher(tmp_path / "c.pt", search_size=48)
+    with pytest.raises(ConfigError, match="c.pt takes other crops"):  # every member is checked, by name
+        load_teacher(tiny_config(tmp_path / "odd", distill={"teacher": [paths[0], odd]}).distill, student)
+
+
+@pytest.mark.parametrize("teachers", [1, 2])
+def test_distillation_alone_pulls_the_student_towards_the_teacher(tmp_path, teachers):
     # every ground-truth term off: the loss is the teacher's terms alone, so both must fall
+    paths = [_tiny_teacher(tmp_path / f"t{i}.pt", seed=123 + i) for i in range(teachers)]
     cfg = tiny_config(tmp_path, steps=30, ntc={"steps": 0}, ce_weight=0.0, siou_weight=0.0, l1_weight=0.0,
                       lr_drop_fraction=1.0,
-                      distill={"teacher": _tiny_teacher(tmp_path / "t.pt"), "score_weight": 1.0, "box_weight": 1.0})
+                      distill={"teacher": paths[0] if teachers == 1 else paths, "score_weight": 1.0, "box_weight": 1.0})
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # what train_config.json holds reads back the same
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # through JSON: lists, not tuples
     train(cfg)
     log = [r for r in read_log(tmp_path) if r["stage"] == 1]
     for key, ratio in (("distill_kl", 0.5), ("distill_l1", 0.85)):
@@ -492,11 +522,11 @@ def test_shipped_training_configs_parse(path):
 
     stem = get_config(cfg.model).stem
     assert bool(cfg.stem_weights) == (stem != "patch")  # a pretrained stem always names its weights
-    if cfg.distill is not None:  # a committed teacher that takes the trained model's crops
-        teacher = path.parents[1] / cfg.distill.teacher
-        assert teacher.is_file(), teacher
+    if cfg.distill is not None:  # committed teachers that take the trained model's crops
+        teachers = [str(path.parents[1] / t) for t in cfg.distill.teachers]
+        assert all(Path(t).is_file() for t in teachers), teachers
         mcfg = get_config(cfg.model).replace(**cfg.model_overrides)
-        load_teacher(dataclasses.replace(cfg.distill, teacher=str(teacher)), mcfg)
+        load_teacher(dataclasses.replace(cfg.distill, teacher=teachers[0] if len(teachers) == 1 else teachers), mcfg)
 
 
 def test_edge_real_resumes_from_the_committed_checkpoint_path():

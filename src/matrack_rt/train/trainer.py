@@ -67,40 +67,68 @@ class DistillConfig:
     """A frozen teacher's predictions as further stage-1 targets (ours; README deviation 30).
 
     ``teacher`` is a matrack-rt checkpoint whose model takes the same crops as the trained one (template and
-    search size and factor); ``score_weight`` weighs the KL of the score-map softmaxes at ``temperature``
+    search size and factor), or a list of such checkpoints (ours, ship_rule_session41.txt rule 38): an
+    ensemble whose score logits, size and offset maps are averaged, e.g. runs of one recipe with other seeds,
+    so the student is pulled towards what they agree on rather than one run's own failures. ``score_weight``
+    weighs the KL of the score-map softmaxes at ``temperature``
     (every sample, the target-absent crops too: where the teacher puts its mass there is what it knows about
     distractors), ``box_weight`` the L1 between the two models' boxes read at the true centre cell (visible
     samples). The ground-truth terms stay as they are."""
 
-    teacher: str
+    teacher: str | tuple[str, ...]
     score_weight: float = 1.0
     box_weight: float = 0.0
     temperature: float = 1.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.teacher, str) or not self.teacher:
-            raise ConfigError(f"[distill] teacher must be a checkpoint path, got {self.teacher!r}")
+        paths = self.teacher if isinstance(self.teacher, (list, tuple)) else [self.teacher]
+        if not paths or any(not isinstance(p, str) or not p for p in paths) or len(set(paths)) != len(paths):
+            raise ConfigError(f"[distill] teacher must be a checkpoint path or a list of distinct ones, "
+                              f"got {self.teacher!r}")
+        if isinstance(self.teacher, list):  # as a config file gives it; a tuple keeps the frozen config hashable
+            object.__setattr__(self, "teacher", tuple(self.teacher))
         for key in ("score_weight", "box_weight", "temperature"):
             _check_weight(f"[distill] {key}", getattr(self, key))
         if not self.temperature > 0:
             raise ConfigError(f"[distill] temperature must be > 0, got {self.temperature!r}")
 
+    @property
+    def teachers(self) -> tuple[str, ...]:
+        return self.teacher if isinstance(self.teacher, tuple) else (self.teacher,)
+
 
 # the configuration fields that fix what a crop holds: a teacher must agree on every one
 CROP_FIELDS = ("template_size", "search_size", "template_factor", "search_factor")
+TEACHER_OUTPUTS = ("score_logits", "size_map", "offset_map")  # what distill_loss reads
 
 
-def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack:
-    """The frozen teacher in eval mode (no dropout, no Gumbel noise in its gates), refused with the fields that
-    differ when its crops are not the student's."""
-    teacher = load_checkpoint(dcfg.teacher)  # eval mode; fp16 compact weights load into fp32 parameters
-    tcfg = teacher.config
-    differ = [f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in CROP_FIELDS
-              if getattr(tcfg, k) != getattr(student, k)]
-    if differ:
-        raise ConfigError(f"[distill] teacher {dcfg.teacher} takes other crops than the trained model: "
-                          f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}")
-    return teacher.requires_grad_(False)
+class TeacherEnsemble(nn.Module):
+    """Several frozen teachers as one: the mean of their score logits (a product of their score-map softmaxes,
+    renormalized), size maps and offset maps."""
+
+    def __init__(self, teachers: list[MATrack]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(teachers)
+
+    def predict(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
+        outs = [m.predict(template_static, template_dynamic, search) for m in self.members]
+        return {k: torch.stack([o[k] for o in outs]).mean(0) for k in TEACHER_OUTPUTS}
+
+
+def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack | TeacherEnsemble:
+    """The frozen teacher (or ensemble of teachers) in eval mode (no dropout, no Gumbel noise in its gates),
+    refused with the fields that differ when a teacher's crops are not the student's."""
+    teachers = []
+    for path in dcfg.teachers:
+        teacher = load_checkpoint(path)  # eval mode; fp16 compact weights load into fp32 parameters
+        tcfg = teacher.config
+        differ = [f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in CROP_FIELDS
+                  if getattr(tcfg, k) != getattr(student, k)]
+        if differ:
+            raise ConfigError(f"[distill] teacher {path} takes other crops than the trained model: "
+                              f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}")
+        teachers.append(teacher.requires_grad_(False))
+    return teachers[0] if len(teachers) == 1 else TeacherEnsemble(teachers).eval()
 
 
 def distill_loss(out: dict, teacher_out: dict, batch: dict, dcfg: DistillConfig) -> tuple[torch.Tensor, dict]:
