@@ -52,13 +52,13 @@ searches=${LOST_SEARCHES:-1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.
 # choose_lost_search.py bounds the choice by the hold-still arm's score: without it the judge would stop after
 # the sweeps (session 28)
 [[ ",$searches," == *,1:1:0,* ]] || { echo "candidate.sh: LOST_SEARCHES must include the hold-still arm 1:1:0 (the chooser's baseline), got $searches" >&2; exit 2; }
-inc_thr=() inc_search=()
+inc_thr=() inc_search=() margin=(--margin "${INCUMBENT_MARGIN:-1.0}")
 if [ -n "${INCUMBENT_THRESHOLD:-}" ]; then  # the sweep's keys read 0.0, 0.1: the same float form
-  inc_thr=(--incumbent "$(python -c "print(float('$INCUMBENT_THRESHOLD'))")" --margin "${INCUMBENT_MARGIN:-1.0}")
+  inc_thr=(--incumbent "$(python -c "print(float('$INCUMBENT_THRESHOLD'))")" "${margin[@]}")
 fi
 if [ -n "${INCUMBENT_SEARCH:-}" ]; then
   [[ ",$searches," == *,$INCUMBENT_SEARCH,* ]] || { echo "candidate.sh: INCUMBENT_SEARCH $INCUMBENT_SEARCH must be one of LOST_SEARCHES ($searches)" >&2; exit 2; }
-  inc_search=(--incumbent "$INCUMBENT_SEARCH" --margin "${INCUMBENT_MARGIN:-1.0}")
+  inc_search=(--incumbent "$INCUMBENT_SEARCH" "${margin[@]}")
 fi
 for d in data/dev_night data/synth_night_val data/synth_night_val2 "$synth" $heldout $(for sd in $seeds; do dark $sd; done); do
   [ -d $d ] || { echo "candidate.sh: $d is missing (see models/build_default.sh steps 2-3)" >&2; exit 2; }
