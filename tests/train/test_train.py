@@ -276,6 +276,66 @@ def test_an_ensemble_of_teachers_averages_their_maps(tmp_path):
         load_teacher(tiny_config(tmp_path / "odd", distill={"teacher": [paths[0], odd]}).distill, student)
 
 
+def test_a_wider_teacher_crop_padded_with_zeros_is_the_crop_past_the_frame_edge():
+    # the geometry PaddedTeacher relies on: a student region whose bottom-right corner is the frame's, widened by a
+    # cell at the same px per target side, crops the student's pixels and then zeros (the padded crop, exactly)
+    import numpy as np
+
+    from matrack_rt.geometry import CropInfo, crop
+
+    rng = np.random.default_rng(11)
+    frame = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)
+    side = 80.0  # frame px of the student's 64 px crop: 1.25 frame px a crop px
+    student = crop(frame, CropInfo(x0=128 - side, y0=96 - side, scale=64 / side, out_size=64))
+    wider = crop(frame, CropInfo(x0=128 - side, y0=96 - side, scale=64 / side, out_size=80))
+    padded = np.zeros_like(wider)
+    padded[:64, :64] = student
+    assert student.any() and np.array_equal(wider, padded)
+
+
+@pytest.mark.parametrize("search_size, search_factor, pad", [(80, 5.0, (0, 16)), (96, 6.0, (16, 16))])
+def test_a_wider_teacher_is_read_on_the_students_cells(tmp_path, search_size, search_factor, pad):
+    from matrack_rt.train.losses import boxes_at_center
+    from matrack_rt.train.trainer import PaddedTeacher
+
+    student = get_config("edge_patch").replace(**TINY_MODEL)  # 64 px at factor 4: 16 px a target side, 4 x 4 cells
+    path = _tiny_teacher(tmp_path / "wide.pt", search_size=search_size, search_factor=search_factor)
+    wrapped = load_teacher(tiny_config(tmp_path / "run", distill={"teacher": path}).distill, student)
+    assert isinstance(wrapped, PaddedTeacher) and wrapped.pad_px == pad and not wrapped.training
+    g = torch.Generator().manual_seed(5)  # fresh random crops
+    crops = [torch.randint(0, 256, (3, n, n, 3), generator=g, dtype=torch.uint8) for n in (32, 32, 64)]
+    teacher = load_checkpoint(path)
+    lo, hi = pad
+    padded = torch.zeros(3, search_size, search_size, 3, dtype=torch.uint8)
+    padded[:, lo:lo + 64, lo:lo + 64] = crops[2]
+    with torch.no_grad():
+        mine = wrapped.predict(*crops)
+        theirs = teacher.predict(crops[0], crops[1], padded)
+    c = lo // 16
+    for key in ("score_logits", "size_map", "offset_map"):
+        assert mine[key].shape[-2:] == (4, 4)
+    torch.testing.assert_close(mine["score_logits"], theirs["score_logits"][..., c:c + 4, c:c + 4])
+    # a box read in the student's crop is the teacher's box in the same pixels
+    box = torch.rand(3, 4, generator=g) * 0.9 + 0.05  # student-normalized cx, cy, w, h
+    in_teacher = torch.cat([(box[:, :2] * 64 + lo) / search_size, box[:, 2:] * 64 / search_size], 1)
+    px_student = boxes_at_center(box, mine["size_map"], mine["offset_map"]) * 64
+    px_teacher = boxes_at_center(in_teacher, theirs["size_map"], theirs["offset_map"]) * search_size
+    px_teacher[:, :2] -= lo
+    torch.testing.assert_close(px_student, px_teacher)
+
+
+@pytest.mark.parametrize("over, message", [
+    ({"search_size": 80}, "20 px per target side"),  # wider by a cell but at factor 4: a smaller target
+    ({"search_size": 48, "search_factor": 3.0}, "a wider teacher crop must add whole cells"),  # narrower
+    ({"search_size": 80, "search_factor": 5.0, "template_size": 48}, "template_size 48"),
+])
+def test_a_wider_teacher_that_does_not_align_is_refused(tmp_path, over, message):
+    student = get_config("edge_patch").replace(**TINY_MODEL)
+    path = _tiny_teacher(tmp_path / "t.pt", **over)
+    with pytest.raises(ConfigError, match=message):
+        load_teacher(tiny_config(tmp_path / "run", distill={"teacher": path}).distill, student)
+
+
 @pytest.mark.parametrize("teachers", [1, 2])
 def test_distillation_alone_pulls_the_student_towards_the_teacher(tmp_path, teachers):
     # every ground-truth term off: the loss is the teacher's terms alone, so both must fall

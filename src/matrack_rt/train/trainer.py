@@ -115,6 +115,50 @@ class TeacherEnsemble(nn.Module):
         return {k: torch.stack([o[k] for o in outs]).mean(0) for k in TEACHER_OUTPUTS}
 
 
+class PaddedTeacher(nn.Module):
+    """A teacher whose search crop is wider than the student's by whole score cells at the same pixels per target
+    side (ours, ship_rule_session42.txt rule 39: the shipped 128 px model, 4 sides, for the 112 px line's 3.5).
+
+    Centred crops of the two sizes put their cells half a cell apart (8 x 8 against 7 x 7 at stride 16). The
+    teacher is given the student's own crop, zero-padded (the value a crop past the frame's edge has) by
+    ``pad_cells`` cells, ``pad_cells // 2`` of them before (top, left) and the rest after (bottom, right), so the
+    student's cells are exactly the teacher's cells ``before .. before + F - 1``; its maps are read there. Score
+    logits and offsets (in cells) carry over; sizes are fractions of the crop side, so they are scaled by
+    teacher side / student side."""
+
+    def __init__(self, teacher: MATrack, student: MATrackConfig) -> None:
+        super().__init__()
+        self.teacher = teacher
+        stride = student.output_stride
+        self.pad_cells = (teacher.config.search_size - student.search_size) // stride
+        self.before = self.pad_cells // 2
+        self.feat = student.feat_size
+        self.pad_px = (self.before * stride, (self.pad_cells - self.before) * stride)
+        self.size_scale = teacher.config.search_size / student.search_size
+
+    def predict(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
+        lo, hi = self.pad_px
+        # NHWC: the last dimension's pad comes first (channels none, then width, then height)
+        padded = nn.functional.pad(search, (0, 0, lo, hi, lo, hi))
+        out = self.teacher.predict(template_static, template_dynamic, padded)
+        cells = slice(self.before, self.before + self.feat)
+        return {"score_logits": out["score_logits"][..., cells, cells],
+                "size_map": out["size_map"][..., cells, cells] * self.size_scale,
+                "offset_map": out["offset_map"][..., cells, cells]}
+
+
+def padded_alignment(teacher: MATrackConfig, student: MATrackConfig) -> str | None:
+    """Why a teacher with another search crop cannot be read on the student's cells (None: it can; PaddedTeacher)."""
+    extra = teacher.search_size - student.search_size
+    if extra <= 0 or extra % student.output_stride:
+        return (f"search_size {teacher.search_size} (student {student.search_size}; a wider teacher crop must add "
+                f"whole cells of {student.output_stride} px)")
+    if not math.isclose(teacher.search_size / teacher.search_factor, student.search_size / student.search_factor):
+        return (f"{teacher.search_size / teacher.search_factor:g} px per target side (search_size / search_factor; "
+                f"student {student.search_size / student.search_factor:g})")
+    return None
+
+
 def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack | TeacherEnsemble:
     """The frozen teacher (or ensemble of teachers) in eval mode (no dropout, no Gumbel noise in its gates),
     refused with the fields that differ when a teacher's crops are not the student's."""
@@ -124,10 +168,15 @@ def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack | Teach
         tcfg = teacher.config
         differ = [f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in CROP_FIELDS
                   if getattr(tcfg, k) != getattr(student, k)]
-        if differ:
+        template_differs = any(k.startswith("template") for k in CROP_FIELDS if getattr(tcfg, k) != getattr(student, k))
+        why = padded_alignment(tcfg, student) if differ and not template_differs else None
+        if differ and (template_differs or why):
             raise ConfigError(f"[distill] teacher {path} takes other crops than the trained model: "
-                              f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}")
-        teachers.append(teacher.requires_grad_(False))
+                              f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}, or a search crop "
+                              f"wider by whole cells at the same px per target side"
+                              + (f" (it differs in {why})" if why else ""))
+        teacher = teacher.requires_grad_(False)
+        teachers.append(PaddedTeacher(teacher, student).eval() if differ else teacher)
     return teachers[0] if len(teachers) == 1 else TeacherEnsemble(teachers).eval()
 
 
