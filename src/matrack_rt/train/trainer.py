@@ -159,20 +159,21 @@ def padded_alignment(teacher: MATrackConfig, student: MATrackConfig) -> str | No
     return None
 
 
-def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack | TeacherEnsemble:
-    """The frozen teacher (or ensemble of teachers) in eval mode (no dropout, no Gumbel noise in its gates),
-    refused with the fields that differ when a teacher's crops are not the student's."""
+def load_teacher(dcfg: DistillConfig, student: MATrackConfig) -> MATrack | PaddedTeacher | TeacherEnsemble:
+    """The frozen teacher (or ensemble of teachers) in eval mode (no dropout, no Gumbel noise in its gates), a
+    wider one wrapped in :class:`PaddedTeacher`, refused with the fields that differ when a teacher's crops are
+    neither the student's nor alignable with them."""
     teachers = []
     for path in dcfg.teachers:
         teacher = load_checkpoint(path)  # eval mode; fp16 compact weights load into fp32 parameters
         tcfg = teacher.config
-        differ = [f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in CROP_FIELDS
-                  if getattr(tcfg, k) != getattr(student, k)]
-        template_differs = any(k.startswith("template") for k in CROP_FIELDS if getattr(tcfg, k) != getattr(student, k))
-        why = padded_alignment(tcfg, student) if differ and not template_differs else None
-        if differ and (template_differs or why):
-            raise ConfigError(f"[distill] teacher {path} takes other crops than the trained model: "
-                              f"{', '.join(differ)}; expected the same {', '.join(CROP_FIELDS)}, or a search crop "
+        differ = [k for k in CROP_FIELDS if getattr(tcfg, k) != getattr(student, k)]
+        templates_differ = any(k.startswith("template") for k in differ)
+        why = padded_alignment(tcfg, student) if differ and not templates_differ else None
+        if templates_differ or why:
+            listed = ", ".join(f"{k} {getattr(tcfg, k)} (student {getattr(student, k)})" for k in differ)
+            raise ConfigError(f"[distill] teacher {path} takes other crops than the trained model: {listed}; "
+                              f"expected the same {', '.join(CROP_FIELDS)}, or the same templates and a search crop "
                               f"wider by whole cells at the same px per target side"
                               + (f" (it differs in {why})" if why else ""))
         teacher = teacher.requires_grad_(False)
