@@ -121,19 +121,18 @@ class PaddedTeacher(nn.Module):
 
     Centred crops of the two sizes put their cells half a cell apart (8 x 8 against 7 x 7 at stride 16). The
     teacher is given the student's own crop, zero-padded (the value a crop past the frame's edge has) by
-    ``pad_cells`` cells, ``pad_cells // 2`` of them before (top, left) and the rest after (bottom, right), so the
-    student's cells are exactly the teacher's cells ``before .. before + F - 1``; its maps are read there. Score
-    logits and offsets (in cells) carry over; sizes are fractions of the crop side, so they are scaled by
-    teacher side / student side."""
+    whole cells, half of them (rounded down) before (top, left) and the rest after (bottom, right), so the
+    student's cells are exactly the teacher's cells ``cells``; its maps are read there. Score logits and offsets (in
+    cells) carry over; sizes are fractions of the crop side, so they are scaled by teacher side / student side."""
 
     def __init__(self, teacher: MATrack, student: MATrackConfig) -> None:
         super().__init__()
         self.teacher = teacher
         stride = student.output_stride
-        self.pad_cells = (teacher.config.search_size - student.search_size) // stride
-        self.before = self.pad_cells // 2
-        self.feat = student.feat_size
-        self.pad_px = (self.before * stride, (self.pad_cells - self.before) * stride)
+        extra = (teacher.config.search_size - student.search_size) // stride
+        before = extra // 2
+        self.pad_px = (before * stride, (extra - before) * stride)
+        self.cells = slice(before, before + student.feat_size)
         self.size_scale = teacher.config.search_size / student.search_size
 
     def predict(self, template_static, template_dynamic, search) -> dict[str, torch.Tensor]:
@@ -141,16 +140,15 @@ class PaddedTeacher(nn.Module):
         # NHWC: the last dimension's pad comes first (channels none, then width, then height)
         padded = nn.functional.pad(search, (0, 0, lo, hi, lo, hi))
         out = self.teacher.predict(template_static, template_dynamic, padded)
-        cells = slice(self.before, self.before + self.feat)
-        return {"score_logits": out["score_logits"][..., cells, cells],
-                "size_map": out["size_map"][..., cells, cells] * self.size_scale,
-                "offset_map": out["offset_map"][..., cells, cells]}
+        read = {k: out[k][..., self.cells, self.cells] for k in TEACHER_OUTPUTS}
+        read["size_map"] = read["size_map"] * self.size_scale
+        return read
 
 
 def padded_alignment(teacher: MATrackConfig, student: MATrackConfig) -> str | None:
     """Why a teacher with another search crop cannot be read on the student's cells (None: it can; PaddedTeacher)."""
-    extra = teacher.search_size - student.search_size
-    if extra <= 0 or extra % student.output_stride:
+    # crop sides are multiples of the 16 px output stride (MATrackConfig), so a wider crop adds whole cells
+    if teacher.search_size <= student.search_size:
         return (f"search_size {teacher.search_size} (student {student.search_size}; a wider teacher crop must add "
                 f"whole cells of {student.output_stride} px)")
     if not math.isclose(teacher.search_size / teacher.search_factor, student.search_size / student.search_factor):
