@@ -651,12 +651,44 @@ def test_wide_search_crops_shrink_the_target_as_the_lost_search_does(probability
 @pytest.mark.parametrize("field, value", [
     ("wide_probability", 1.5), ("wide_probability", -0.1), ("wide_max_scale", 0.5), ("negative_probability", 2),
     ("search_center", -1.0), ("color_jitter", float("nan")), ("flip_probability", True),
+    ("dynamic_template_scale", -0.1), ("dynamic_template_center", float("inf")), ("dynamic_template_scale", True),
 ])
 def test_jitter_config_rejects_out_of_range_values(field, value):
     from matrack_rt.train.data import JitterConfig
 
     with pytest.raises(ConfigError, match=f"jitter.{field}"):
         JitterConfig(**{field: value})
+
+
+@pytest.mark.parametrize("dynamic_scale, dynamic_center, dynamic_moves", [
+    (None, None, False),   # unset: the dynamic template is cropped as the static one (unjittered here)
+    (0.0, 0.0, False),
+    (0.3, 0.0, True),      # scale only: the target's drawn size changes from sample to sample
+    (0.0, 0.5, True),      # centre only
+    (0.13, 0.25, True),    # rule 41's setting
+])
+def test_dynamic_template_jitter_moves_only_the_dynamic_crop(dynamic_scale, dynamic_center, dynamic_moves):
+    import numpy as np
+
+    from matrack_rt.config import get_config
+    from matrack_rt.train.data import JitterConfig, make_sample
+
+    cfg = get_config("edge")
+    base = dict(search_scale=0.25, search_center=3.0, flip_probability=0, blur_probability=0, color_jitter=0)
+    plain = JitterConfig(**base)
+    jit = JitterConfig(**base, dynamic_template_scale=dynamic_scale, dynamic_template_center=dynamic_center)
+    rng = np.random.default_rng(7)
+    frame = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    view = (frame, np.array([140.0, 100.0, 30.0, 24.0]), True)
+    for seed in range(4):
+        a = make_sample([view] * 3, cfg, plain, np.random.default_rng(seed))
+        b = make_sample([view] * 3, cfg, jit, np.random.default_rng(seed))
+        # the static template and the search crop (and so the sample stream) stay as they were
+        np.testing.assert_array_equal(np.asarray(a["template_static"]), np.asarray(b["template_static"]))
+        np.testing.assert_array_equal(np.asarray(a["search"]), np.asarray(b["search"]))
+        np.testing.assert_array_equal(a["box"].numpy(), b["box"].numpy())
+        moved = not np.array_equal(np.asarray(a["template_dynamic"]), np.asarray(b["template_dynamic"]))
+        assert moved == dynamic_moves, seed
 
 
 @pytest.mark.parametrize("min_side, region", [(0, 10), (24, 24), (8, 10)])

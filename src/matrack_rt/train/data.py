@@ -28,6 +28,11 @@ class JitterConfig:
     search_center: float = 3.0
     template_scale: float = 0.0
     template_center: float = 0.0
+    # ours (session 43, rule 41): the dynamic template's own jitter. At run time it is cropped on the tracker's
+    # box, whose error on validation frames with IoU > 0.5 is a log-size std of ~0.13 and a centre offset of
+    # ~0.25 target sides (uniform width); the static template comes from the user's box. None: as the static one.
+    dynamic_template_scale: float | None = None
+    dynamic_template_center: float | None = None
     flip_probability: float = 0.5
     blur_probability: float = 0.1
     color_jitter: float = 0.2  # per-crop brightness/contrast/channel-gain jitter amplitude
@@ -43,13 +48,24 @@ class JitterConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
                 raise ConfigError(f"jitter.{name} must be a probability in [0, 1], got {v!r}")
-        for name in ("search_scale", "search_center", "template_scale", "template_center", "color_jitter"):
+        for name in ("search_scale", "search_center", "template_scale", "template_center", "color_jitter",
+                     "dynamic_template_scale", "dynamic_template_center"):
             v = getattr(self, name)
+            if v is None and name.startswith("dynamic_"):
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ConfigError(f"jitter.{name} must be a finite number >= 0, got {v!r}")
         v = self.wide_max_scale
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 1:
             raise ConfigError(f"jitter.wide_max_scale must be a finite number >= 1, got {v!r}")
+
+    @property
+    def dynamic_scale(self) -> float:
+        return self.template_scale if self.dynamic_template_scale is None else self.dynamic_template_scale
+
+    @property
+    def dynamic_center(self) -> float:
+        return self.template_center if self.dynamic_template_center is None else self.dynamic_template_center
 
 
 def _jittered_box(box: np.ndarray, scale: float, center: float, rng: np.random.Generator) -> np.ndarray:
@@ -100,8 +116,8 @@ def make_sample(views: list[View], cfg: MATrackConfig, jit: JitterConfig, rng: n
     for frame, box, size, factor, min_side, sj, cj in (
         (fs, bs, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
          jit.template_center),
-        (fd, bd, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.template_scale,
-         jit.template_center),
+        (fd, bd, cfg.template_size, cfg.template_factor, cfg.template_min_side, jit.dynamic_scale,
+         jit.dynamic_center),
         (fx, ref, cfg.search_size, cfg.search_factor * widen, round(cfg.search_min_side * widen), search_scale,
          search_center * widen),
     ):
