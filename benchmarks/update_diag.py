@@ -19,8 +19,16 @@ import cv2
 import numpy as np
 
 from matrack_rt.eval.datasets import load_dataset
-from matrack_rt.eval.metrics import overlap_ratio
 from matrack_rt.tracker import Tracker
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two (x, y, w, h) boxes. Not ``metrics.overlap_ratio``: its pysot rule counts a truth box touching the
+    frame's top or left edge (x or y = 0) as no box, and such frames are where targets leave."""
+    w = min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0])
+    h = min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1])
+    inter = max(0.0, w) * max(0.0, h)
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
 
 
 def ntc_rows(model: str, dataset: str, root: str) -> np.ndarray:
@@ -37,7 +45,8 @@ def ntc_rows(model: str, dataset: str, root: str) -> np.ndarray:
             r = tracker.track(frame)
             if np.isnan(r.confidence):
                 continue  # the NTC did not run on this frame
-            iou = float(overlap_ratio(np.array([r.box]), gt[i:i + 1])[0])  # -1: no valid box on this frame
+            valid = bool(np.isfinite(gt[i]).all() and gt[i][2] > 0 and gt[i][3] > 0)
+            iou = box_iou(np.asarray(r.box), gt[i]) if valid else -1.0
             rows.append((k, i, r.score, r.confidence, float(r.template_updated), iou))
     return np.array(rows, np.float64).reshape(-1, 6)
 

@@ -686,3 +686,68 @@ def test_ort_modes_benchmark_rejects_bad_arguments(micro_export, args, message):
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ort_modes.py"), *args], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr
+
+
+@pytest.mark.parametrize("a, b, iou", [
+    ((0, 0, 10, 10), (0, 0, 10, 10), 1.0),   # a box at the frame's top-left corner is a box (pysot's rule says not)
+    ((0, 0, 10, 10), (5, 0, 10, 10), 50 / 150),
+    ((0, 0, 10, 10), (20, 20, 5, 5), 0.0),
+    ((2, 3, 4, 6), (2, 3, 2, 6), 0.5),
+])
+def test_update_diag_box_iou(a, b, iou):
+    assert _load_script("update_diag").box_iou(np.array(a, float), np.array(b, float)) == pytest.approx(iou)
+
+
+def test_update_diag_summary_counts_bad_candidates_and_the_floor():
+    diag = _load_script("update_diag")
+    # (sequence, frame, peak score, s_c, taken, IoU): four taken with a wrong box or none, four right, two not taken
+    rows = np.array([(0, 10, 0.2, 0.5, 1, 0.1), (0, 20, 0.4, 0.5, 1, -1.0), (0, 30, 0.6, 0.5, 1, 0.3),
+                     (0, 40, 0.8, 0.5, 1, 0.45), (1, 10, 0.5, 0.5, 1, 0.9), (1, 20, 0.7, 0.5, 1, 0.8),
+                     (1, 30, 0.9, 0.5, 1, 0.7), (1, 40, 0.95, 0.5, 1, 0.6), (2, 10, 0.1, 0.2, 0, 0.0),
+                     (2, 20, 0.99, 0.9, 0, 0.9)])
+    lines = diag.summary(rows)
+    assert lines[0] == "NTC runs 10, taken 8, taken with IoU < 0.5 4 (50%)"
+    # the median of the bad peaks (0.2, 0.4, 0.6, 0.8) is 0.5: it keeps the good ones at 0.7, 0.9, 0.95 and 0.5 -> 100%
+    assert "peak score 0.500, keeps 100% of the good taken" in lines[1]
+    assert "peak score 0.650, keeps 75% of the good taken" in lines[2]  # 75th percentile of the bad peaks
+
+
+@pytest.mark.parametrize("mode, crop_on", [("tracked", "box"), ("truth", "truth"), ("jitter", "near_truth")])
+def test_template_probe_crops_the_candidate_on_the_box_its_mode_names(mode, crop_on):
+    from fakes import ScriptedBackend
+
+    from matrack_rt.geometry import crop
+    from matrack_rt.tracker import template_region
+
+    probe = _load_script("template_probe")
+    rng = np.random.default_rng(3)
+    frame = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    truth = np.tile([30.0, 30.0, 24.0, 18.0], (12, 1))
+    truth[0] = (60, 40, 20, 20)
+    backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 12)  # s_c 0.6: in the fake's band (0.5, 1)
+    t = probe.TemplateProbeTracker(backend, mode, truth, seed=0)
+    t.init(frame, truth[0])
+    results = [t.track(frame) for _ in range(10)]
+    assert results[-1].template_updated and len(backend.candidates) == 2  # init's encoding, then frame 10's
+    at_truth = crop(frame, template_region(truth[10], backend.metadata))[None]
+    at_box = crop(frame, template_region(np.array(results[-1].box), backend.metadata))[None]
+    got = backend.candidates[-1]
+    assert not np.array_equal(at_truth, at_box)
+    if crop_on == "box":
+        np.testing.assert_array_equal(got, at_box)
+    elif crop_on == "truth":
+        np.testing.assert_array_equal(got, at_truth)
+    else:  # jittered around the truth: neither crop exactly
+        assert not np.array_equal(got, at_truth) and not np.array_equal(got, at_box)
+
+
+def test_template_probe_frozen_never_updates_and_refuses_unknown_modes(capsys):
+    from fakes import ScriptedBackend
+
+    probe = _load_script("template_probe")
+    backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 25)
+    t = probe.TemplateProbeTracker(backend, "frozen", np.tile([30.0, 30.0, 24.0, 18.0], (26, 1)), seed=0)
+    t.init(np.zeros((120, 160, 3), np.uint8), (60, 40, 20, 20))
+    assert not any(t.track(np.zeros((120, 160, 3), np.uint8)).template_updated for _ in range(25))
+    assert probe.main(["m.onnx", "synthetic", "root", "tracked,oracle"]) == 2
+    assert "unknown mode(s) ['oracle']" in capsys.readouterr().err
