@@ -9,7 +9,9 @@ MODES is a comma-separated list of:
              replaces the dynamic template; a frame without a valid box falls back to the tracker's box);
 ``jitter``   the ground-truth box jittered as training's ``jitter.dynamic_template_scale`` 0.13 /
              ``dynamic_template_center`` 0.25 jitter it (seeded per sequence);
-``frozen``   no template updates: the dynamic template stays the first frame's.
+``frozen``   no template updates: the dynamic template stays the first frame's;
+``refine``   a second look (rule 45): graph 1 runs once more on a search crop centred on the tracker's new box and
+             the candidate is cropped on the box that run decodes.
 Prints the mean AUC (x100) and the per-sequence AUCs per mode, WORKERS (default 2) processes of 1 thread each;
 with RESTARTS > 1 a sequence's AUC is its mean over that many restarts (``matrack-rt eval --restarts``).
 """
@@ -25,10 +27,11 @@ import numpy as np
 from matrack_rt.eval.datasets import load_dataset, restart_segments
 from matrack_rt.eval.metrics import ope_scores
 from matrack_rt.eval.runner import run_sequence
-from matrack_rt.tracker import Tracker
+from matrack_rt.geometry import clip_box, crop, cxcywh_to_xywh, decode_peak
+from matrack_rt.tracker import Tracker, search_region
 from matrack_rt.train.data import _jittered_box
 
-MODES = ("tracked", "truth", "jitter", "frozen")
+MODES = ("tracked", "truth", "jitter", "frozen", "refine")
 JITTER_SCALE, JITTER_CENTER = 0.13, 0.25  # rule 41's training setting
 
 
@@ -42,12 +45,24 @@ class TemplateProbeTracker(Tracker):
     def _template(self, img, box):
         if self._state is None or self.mode in ("tracked", "frozen"):  # init, or the tracker as it ships
             return super()._template(img, box)
+        if self.mode == "refine":
+            return super()._template(img, self._second_look(img, box))
         gt = self.truth[self._state.frame_index + 1]  # track() asks before it moves the frame index on
         if not (np.isfinite(gt).all() and gt[2] > 0 and gt[3] > 0):
             return super()._template(img, box)
         if self.mode == "jitter":
             gt = _jittered_box(gt, JITTER_SCALE, JITTER_CENTER, self.rng)
         return super()._template(img, gt)
+
+
+    def _second_look(self, img, box):
+        """The box graph 1 decodes on a search crop centred on ``box`` (the tracker's own decoding)."""
+        m, st = self._meta, self._state
+        info = search_region(box, m)
+        out = self.model.run_graph1(st.template_tokens, crop(img, info)[None])
+        box_n, _, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
+        in_crop = cxcywh_to_xywh(box_n * m.search_size)
+        return clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
 
 
 def _auc(job) -> float:

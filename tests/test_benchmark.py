@@ -751,3 +751,25 @@ def test_template_probe_frozen_never_updates_and_refuses_unknown_modes(capsys):
     assert not any(t.track(np.zeros((120, 160, 3), np.uint8)).template_updated for _ in range(25))
     assert probe.main(["m.onnx", "synthetic", "root", "tracked,oracle"]) == 2
     assert "unknown mode(s) ['oracle']" in capsys.readouterr().err
+
+
+def test_template_probe_refine_takes_a_second_look_at_each_ntc_check():
+    from fakes import ScriptedBackend
+
+    from matrack_rt.geometry import crop
+    from matrack_rt.tracker import template_region
+
+    probe = _load_script("template_probe")
+    frame = np.random.default_rng(4).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    truth = np.tile([60.0, 40.0, 20.0, 20.0], (12, 1))
+    runs = {}
+    for mode in ("tracked", "refine"):
+        backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 14)  # the peak off the crop's centre
+        t = probe.TemplateProbeTracker(backend, mode, truth, seed=0)
+        t.init(frame, truth[0])
+        results = [t.track(frame) for _ in range(10)]
+        runs[mode] = (backend.calls, backend.candidates[-1], results[-1].box)
+    assert runs["tracked"][0] == 10 and runs["refine"][0] == 11  # one more graph-1 run, at frame 10's NTC check
+    np.testing.assert_array_equal(runs["tracked"][1], crop(frame, template_region(np.array(runs["tracked"][2]),
+                                                                                   ScriptedBackend([]).metadata))[None])
+    assert not np.array_equal(runs["refine"][1], runs["tracked"][1])  # cropped on the second look's box
