@@ -27,7 +27,6 @@ import numpy as np
 from matrack_rt.eval.datasets import load_dataset, restart_segments
 from matrack_rt.eval.metrics import ope_scores
 from matrack_rt.eval.runner import run_sequence
-from matrack_rt.geometry import clip_box, crop, cxcywh_to_xywh, decode_peak
 from matrack_rt.tracker import Tracker, search_region
 from matrack_rt.train.data import _jittered_box
 
@@ -38,38 +37,36 @@ JITTER_SCALE, JITTER_CENTER = 0.13, 0.25  # rule 41's training setting
 class TemplateProbeTracker(Tracker):
     """The shipped tracker with the candidate dynamic template cropped on another box."""
 
-    def __init__(self, model, mode: str, truth: np.ndarray, seed: int) -> None:
+    def __init__(self, model, mode: str, truth: np.ndarray, valid: np.ndarray, seed: int) -> None:
         super().__init__(model, intra_op_threads=1, template_updates=mode != "frozen")
-        self.mode, self.truth, self.rng = mode, truth, np.random.default_rng(seed)
+        self.mode, self.truth, self.valid, self.rng = mode, truth, valid, np.random.default_rng(seed)
 
     def _template(self, img, box):
         if self._state is None or self.mode in ("tracked", "frozen"):  # init, or the tracker as it ships
             return super()._template(img, box)
         if self.mode == "refine":
             return super()._template(img, self._second_look(img, box))
-        gt = self.truth[self._state.frame_index + 1]  # track() asks before it moves the frame index on
-        if not (np.isfinite(gt).all() and gt[2] > 0 and gt[3] > 0):
+        index = self._state.frame_index + 1  # track() asks before it moves the frame index on
+        if not self.valid[index]:
             return super()._template(img, box)
+        gt = self.truth[index]
         if self.mode == "jitter":
             gt = _jittered_box(gt, JITTER_SCALE, JITTER_CENTER, self.rng)
         return super()._template(img, gt)
 
-
     def _second_look(self, img, box):
-        """The box graph 1 decodes on a search crop centred on ``box`` (the tracker's own decoding)."""
-        m, st = self._meta, self._state
-        info = search_region(box, m)
-        out = self.model.run_graph1(st.template_tokens, crop(img, info)[None])
-        box_n, _, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], self.window)
-        in_crop = cxcywh_to_xywh(box_n * m.search_size)
-        return clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
+        """The box graph 1 decodes on a search crop centred on ``box``, as the tracker decodes its own."""
+        info = search_region(box, self._meta)
+        _, box_n, _ = self._look(img, info, self.window)
+        return self._frame_box(box_n, info)
 
 
 def _auc(job) -> float:
     model, dataset, root, name, mode, segment, restarts = job
     cv2.setNumThreads(1)
     seq = restart_segments(load_dataset(dataset, root, [name])[0], restarts)[segment]
-    tracker = TemplateProbeTracker(model, mode, np.asarray(seq.ground_truth, np.float64), seed=segment)
+    tracker = TemplateProbeTracker(model, mode, np.asarray(seq.ground_truth, np.float64), seq.valid_mask(),
+                                   seed=segment)
     boxes, _ = run_sequence(tracker, seq)
     return ope_scores(boxes, seq.ground_truth)["auc"]
 

@@ -6,9 +6,10 @@
 
 Tracks every sequence once (the tracker as it ships, 1 thread) and, at every NTC run, records the frame's peak
 score, s_c, whether the candidate replaced the dynamic template, and the IoU of the box it was cropped on with the
-truth (-1 where the frame has no valid box). Prints how many taken candidates came from boxes with IoU < 0.5 (or
+truth (-1 where the frame has no valid visible box, ``Sequence.valid_mask``). Prints how many taken candidates came from boxes with IoU < 0.5 (or
 from frames without the target) and whether a peak-score floor would keep them out: the floor that drops 50% / 75%
-of them and the share of the other taken candidates it keeps. Session 43 read it on the synthetic validation sets (update_diag_session43.txt).
+of them and the share of the other taken candidates it keeps. Session 43 read it on the synthetic validation sets
+(update_diag_session43.txt).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def ntc_rows(model: str, dataset: str, root: str) -> np.ndarray:
     rows = []
     for k, seq in enumerate(load_dataset(dataset, root)):
         tracker = Tracker(model, intra_op_threads=1)
-        gt = np.asarray(seq.ground_truth, np.float64)
+        gt, valid = np.asarray(seq.ground_truth, np.float64), seq.valid_mask()
         for i, path in enumerate(seq.frames):
             frame = cv2.imread(path, cv2.IMREAD_COLOR)
             if i == 0:
@@ -45,8 +46,7 @@ def ntc_rows(model: str, dataset: str, root: str) -> np.ndarray:
             r = tracker.track(frame)
             if np.isnan(r.confidence):
                 continue  # the NTC did not run on this frame
-            valid = bool(np.isfinite(gt[i]).all() and gt[i][2] > 0 and gt[i][3] > 0)
-            iou = box_iou(np.asarray(r.box), gt[i]) if valid else -1.0
+            iou = box_iou(np.asarray(r.box), gt[i]) if valid[i] else -1.0
             rows.append((k, i, r.score, r.confidence, float(r.template_updated), iou))
     return np.array(rows, np.float64).reshape(-1, 6)
 

@@ -725,7 +725,7 @@ def test_template_probe_crops_the_candidate_on_the_box_its_mode_names(mode, crop
     truth = np.tile([30.0, 30.0, 24.0, 18.0], (12, 1))
     truth[0] = (60, 40, 20, 20)
     backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 12)  # s_c 0.6: in the fake's band (0.5, 1)
-    t = probe.TemplateProbeTracker(backend, mode, truth, seed=0)
+    t = probe.TemplateProbeTracker(backend, mode, truth, np.ones(len(truth), bool), seed=0)
     t.init(frame, truth[0])
     results = [t.track(frame) for _ in range(10)]
     assert results[-1].template_updated and len(backend.candidates) == 2  # init's encoding, then frame 10's
@@ -746,7 +746,8 @@ def test_template_probe_frozen_never_updates_and_refuses_unknown_modes(capsys):
 
     probe = _load_script("template_probe")
     backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 25)
-    t = probe.TemplateProbeTracker(backend, "frozen", np.tile([30.0, 30.0, 24.0, 18.0], (26, 1)), seed=0)
+    t = probe.TemplateProbeTracker(backend, "frozen", np.tile([30.0, 30.0, 24.0, 18.0], (26, 1)), np.ones(26, bool),
+                                   seed=0)
     t.init(np.zeros((120, 160, 3), np.uint8), (60, 40, 20, 20))
     assert not any(t.track(np.zeros((120, 160, 3), np.uint8)).template_updated for _ in range(25))
     assert probe.main(["m.onnx", "synthetic", "root", "tracked,oracle"]) == 2
@@ -765,7 +766,7 @@ def test_template_probe_refine_takes_a_second_look_at_each_ntc_check():
     runs = {}
     for mode in ("tracked", "refine"):
         backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 14)  # the peak off the crop's centre
-        t = probe.TemplateProbeTracker(backend, mode, truth, seed=0)
+        t = probe.TemplateProbeTracker(backend, mode, truth, np.ones(len(truth), bool), seed=0)
         t.init(frame, truth[0])
         results = [t.track(frame) for _ in range(10)]
         runs[mode] = (backend.calls, backend.candidates[-1], results[-1].box)

@@ -282,16 +282,11 @@ class Tracker:
             cx, cy = centres[(st.lost_frames - ls.scan) % len(centres)]
             info = replace(info, x0=cx - side / 2, y0=cy - side / 2)
             window = None  # no prior on where in a scanned region the target reappears
-        search = crop(img, info)[None]
-        out = self.model.run_graph1(st.template_tokens, search)
-        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], window)
+        out, box_n, score = self._look(img, info, window)
         index = st.frame_index + 1
         beyond_last_region = scanning or widen > 1.0
         ok = score > self.lost_threshold and (not beyond_last_region or score > ls.reacquire)
-        new_box = st.box
-        if ok:
-            in_crop = cxcywh_to_xywh(box_n * m.search_size)
-            new_box = clip_box(info.to_frame(in_crop), st.frame_shape[1], st.frame_shape[0], self.clip_margin)
+        new_box = self._frame_box(box_n, info) if ok else st.box
         confidence, updated, last_check = math.nan, False, st.last_check
         tokens = st.template_tokens
         if ok and self.template_updates and index - st.last_check >= self.min_update_interval:
@@ -340,5 +335,17 @@ class Tracker:
         return self._last
 
     # --- internals -------------------------------------------------------------------------------
+    def _look(self, img: np.ndarray, info: CropInfo, window: np.ndarray | None) -> tuple[dict, np.ndarray, float]:
+        """Graph 1 on the search crop ``info`` of ``img``: its outputs, the peak's box in crop-normalized
+        (cx, cy, w, h) and the windowed peak score."""
+        out = self.model.run_graph1(self._state.template_tokens, crop(img, info)[None])
+        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], window)
+        return out, box_n, score
+
+    def _frame_box(self, box_n: np.ndarray, info: CropInfo) -> np.ndarray:
+        """A crop-normalized box from :meth:`_look` as an (x, y, w, h) frame box, clipped to the frame."""
+        h, w = self._state.frame_shape
+        return clip_box(info.to_frame(cxcywh_to_xywh(box_n * self._meta.search_size)), w, h, self.clip_margin)
+
     def _template(self, img: np.ndarray, box: np.ndarray) -> np.ndarray:
         return crop(img, template_region(box, self._meta))[None]
