@@ -4,7 +4,7 @@
     python export/export_onnx.py --config NAME (--checkpoint PATH | --random-init --seed N) --out DIR
                                  [--name FILE_STEM] [--opset 17] [--save-checkpoint] [--lost-threshold T]
                                  [--lost-search GROWTH,MAX_SCALE,DELAY]
-                                 [--update-band LOW,HIGH]
+                                 [--update-band LOW,HIGH] [--window-power G]
 
 Writes DIR/<stem>.onnx (graph 1: backbone + head) and DIR/<stem>.ntc.onnx (graph 2: NTC); <stem>
 defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the checkpoint exported from.
@@ -13,6 +13,7 @@ defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the che
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -40,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lost-search", help="recommended lost-target search to store: "
                                           "GROWTH,MAX_SCALE,DELAY[,REACQUIRE[,SCAN[,COAST]]] (matrack_rt.LostSearch)")
     ap.add_argument("--update-band", help="NTC update band LOW,HIGH the graphs recommend (default: the config's)")
+    ap.add_argument("--window-power", type=float,
+                    help="power of the Hanning window the graphs recommend (default: not stored = 1, OSTrack's)")
     args = ap.parse_args(argv)
 
     if args.checkpoint:
@@ -63,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= args.lost_threshold < 1:
             ap.error(f"--lost-threshold must be in [0, 1), got {args.lost_threshold}")
         extra["matrack_rt.lost_threshold"] = repr(float(args.lost_threshold))
+    if args.window_power is not None:
+        if not (math.isfinite(args.window_power) and args.window_power >= 0):
+            ap.error(f"--window-power must be a finite number >= 0, got {args.window_power}")
+        extra["matrack_rt.window_power"] = repr(float(args.window_power))
     if args.lost_search:
         try:
             extra.update(LostSearch.parse(args.lost_search).to_props())

@@ -152,7 +152,7 @@ def fidelity(model: Path, variants: list[Path], frames: int, seed: int, dataset:
         raise SystemExit(f"no such variant file(s): {', '.join(missing)}")
     feeds = calibration_crops(model, frames, seed=seed, dataset=dataset, root=root)
     ref = OnnxModel(model, providers=["CPUExecutionProvider"])
-    window = hanning_window(ref.metadata.feat_size)
+    window = hanning_window(ref.metadata.feat_size, ref.metadata.window_power)  # the window the tracker decodes with
     reference = [ref.run_graph1(f["template_tokens"], f["search"]) for f in feeds]
     out = {}
     for v in variants:

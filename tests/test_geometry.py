@@ -66,6 +66,24 @@ def test_hanning_window_matches_ostrack():
     assert w.shape == (16, 16) and w.min() > 0
 
 
+@pytest.mark.parametrize("power, edge, centre", [
+    (1.0, 0.5 * (1 - np.cos(2 * np.pi / 8)), 1.0),  # OSTrack's: the edge cell of a 7-cell map weighs 0.146
+    (0.5, np.sqrt(0.5 * (1 - np.cos(2 * np.pi / 8))), 1.0),
+    (0.0, 1.0, 1.0),  # no window
+])
+def test_hanning_window_power(power, edge, centre):
+    w = hanning_window(7, power)
+    assert w.dtype == np.float32 and w.shape == (7, 7)
+    assert w[3, 0] == pytest.approx(edge, rel=1e-6) and w[3, 3] == pytest.approx(centre)
+    np.testing.assert_allclose(w, hanning_window(7) ** power, rtol=1e-5)  # the power of OSTrack's window
+
+
+@pytest.mark.parametrize("power", [-0.5, float("nan"), float("inf"), True, "1"])
+def test_hanning_window_refuses_bad_powers(power):
+    with pytest.raises(ValueError, match="window power"):
+        hanning_window(7, power)
+
+
 def test_decode_peak_on_a_hand_made_map():
     f = 8
     score = np.zeros((f, f), np.float32)

@@ -240,6 +240,26 @@ def test_lost_search_metadata(micro_export, extra, expected):
         assert ModelMetadata.from_props(props, "g1.onnx").lost_search == expected
 
 
+@pytest.mark.parametrize("extra, expected", [
+    ({}, 1.0),  # files exported before the key: OSTrack's window
+    ({"matrack_rt.window_power": "0.5"}, 0.5),
+    ({"matrack_rt.window_power": "0.0"}, 0.0),
+    ({"matrack_rt.window_power": "-1"}, "window_power -1.0"),
+    ({"matrack_rt.window_power": "nan"}, "window_power nan"),
+    ({"matrack_rt.window_power": "soft"}, "malformed"),
+])
+def test_window_power_metadata(micro_export, extra, expected):
+    from matrack_rt.session import ModelMetadata
+
+    _, g1 = micro_export
+    props = {p.key: p.value for p in onnx.load(str(g1)).metadata_props} | extra
+    if isinstance(expected, str):
+        with pytest.raises(ModelFileError, match=expected):
+            ModelMetadata.from_props(props, "g1.onnx")
+    else:
+        assert ModelMetadata.from_props(props, "g1.onnx").window_power == expected
+
+
 @pytest.mark.parametrize("text, name, expected", [
     ("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n\nprocessor\t: 1\nmodel name\t: other\n",
      "model name", "AMD EPYC"),                                     # the first CPU's line

@@ -117,6 +117,30 @@ def test_result_box_follows_the_peak_and_is_float(rng):
     assert all(type(v) is int for v in box)
 
 
+@pytest.mark.parametrize("stored, given, expect_edge", [
+    (1.0, None, False),  # OSTrack's window (4 cells): the edge peak weighs 0.9 * 0.31 = 0.28, the centre's 0.5 * 0.82
+    (0.0, None, True),   # the model's metadata says no window: the stronger edge peak wins
+    (1.0, 0.0, True),    # the argument overrides the metadata
+    (0.0, 1.0, False),
+])
+def test_window_power_decides_between_an_edge_and_a_centre_peak(stored, given, expect_edge, rng):
+    class TwoPeaks(ScriptedBackend):
+        def run_graph1(self, template_tokens, search):
+            out = super().run_graph1(template_tokens, search)
+            out["score_map"][0, 0, 2, 2] = 0.5  # a weaker peak at the centre cell; the script's 0.9 at the edge
+            out["size_map"][0, :, 2, 2] = (0.2, 0.2)
+            return out
+
+    backend = TwoPeaks([(0.9, (2, 0), (0.2, 0.2), 0.9)])
+    backend.metadata = dataclasses.replace(backend.metadata, window_power=stored)
+    t = Tracker(backend, window_power=given)
+    f = frame(rng)
+    t.init(f, (60, 40, 20, 20))
+    r = t.track(f)
+    cx = r.box[0] + r.box[2] / 2  # region 80 px from x = 30: cell 0 -> 30 + 0.5 / 4 * 80, cell 2 -> 30 + 2.5 / 4 * 80
+    assert cx == pytest.approx(40.0 if expect_edge else 80.0)
+
+
 @pytest.mark.parametrize("min_side, side", [(0, 20.0), (64, 64.0), (10, 20.0)])
 def test_search_region_floor_from_the_metadata_decodes_in_the_wider_region(min_side, side, rng):
     # a 5 x 5 target: the region is ceil(5 * 4) = 20 px, or the metadata's floor when larger
@@ -399,6 +423,9 @@ def test_template_updates_off_never_runs_the_ntc(rng):
         ({"lost_search": (1.5, 2.0)}, "lost_search"),
         ({"lost_search": "wide"}, "lost_search"),
         ({"hanning": "yes"}, "hanning"),
+        ({"window_power": -1}, "window_power"),
+        ({"window_power": float("nan")}, "window_power"),
+        ({"window_power": "flat"}, "window_power"),
         ({"clip_margin": -1}, "clip_margin"),
     ],
 )

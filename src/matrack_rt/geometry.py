@@ -114,9 +114,15 @@ def crop(frame: np.ndarray, info: CropInfo, border_value: int = 0) -> np.ndarray
     )
 
 
-def hanning_window(size: int) -> np.ndarray:
-    """OSTrack's window: outer product of 0.5 (1 - cos(2 pi k / (size + 1))), k = 1..size."""
-    h = np.hanning(size + 2)[1:-1].astype(np.float32)
+def hanning_window(size: int, power: float = 1.0) -> np.ndarray:
+    """OSTrack's window: outer product of 0.5 (1 - cos(2 pi k / (size + 1))), k = 1..size, raised to ``power``.
+
+    ``power`` 1 is OSTrack's window; below 1 it is flatter (0: no window). Ours: OSTrack's maps are 16 or 24
+    cells wide, ours 7 or 8, where its edge cells weigh 0.12-0.15 although they lie only 1.5 target sides
+    from the centre; the power is chosen on validation data (README deviation 36)."""
+    if isinstance(power, bool) or not isinstance(power, (int, float)) or not math.isfinite(power) or power < 0:
+        raise ValueError(f"window power must be a finite number >= 0, got {power!r}")
+    h = (np.hanning(size + 2)[1:-1] ** float(power)).astype(np.float32)  # power 1: the same floats as before
     return np.outer(h, h)
 
 

@@ -143,6 +143,7 @@ class ModelMetadata:
     search_min_side: int = 0  # optional key: files exported before it was added crop without a floor
     template_min_side: int = 0  # optional key, as search_min_side
     lost_search: LostSearch | None = None  # optional: how a lost target is searched for
+    window_power: float = 1.0  # optional key: the Hanning window's power (files exported before it: OSTrack's, 1)
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str) -> ModelMetadata:
@@ -173,12 +174,15 @@ class ModelMetadata:
                 search_min_side=int(props.get("matrack_rt.search_min_side", "0")),
                 template_min_side=int(props.get("matrack_rt.template_min_side", "0")),
                 lost_search=LostSearch.from_props(props),
+                window_power=float(props.get("matrack_rt.window_power", "1.0")),
             )
         except ValueError as exc:
             raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc
         for key in ("search_min_side", "template_min_side"):
             if getattr(meta, key) < 0:
                 raise ModelFileError(f"{source}: {key} {getattr(meta, key)} < 0 in metadata")
+        if not math.isfinite(meta.window_power) or meta.window_power < 0:
+            raise ModelFileError(f"{source}: window_power {meta.window_power} in metadata, expected a finite number >= 0")
         if meta.feat_size * meta.output_stride != meta.search_size:
             raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
         return meta

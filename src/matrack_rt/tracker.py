@@ -176,6 +176,8 @@ class Tracker:
             recommendation, else 1 for small graphs such as edge (faster end to end on a small
             CPU), all cores for big ones; 0 = all cores.
         hanning: multiply the score map by a Hanning window before taking the peak.
+        window_power: the window's power (1: OSTrack's Hanning window; below 1 flatter, 0: none).
+            Default: the model's metadata (``matrack_rt.window_power``), else 1.
         update_band: NTC band ``(low, high)``; the dynamic template is replaced when
             low <= s_c <= high. Default: the model's metadata (the shipped model: the paper's
             (0.3, 0.8); the configuration default is (0.5, 1.0)).
@@ -200,7 +202,8 @@ class Tracker:
                  providers: list[str] | None = None, intra_op_threads: int | None = None, hanning: bool = True,
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
                  lost_threshold: float | None = None, clip_margin: float = 2.0,
-                 template_updates: bool = True, lost_search: LostSearch | None = None) -> None:
+                 template_updates: bool = True, lost_search: LostSearch | None = None,
+                 window_power: float | None = None) -> None:
         if model is None and ntc_model is None and providers is None and intra_op_threads is None:
             from .backends import engine_model
 
@@ -239,7 +242,13 @@ class Tracker:
         self.lost_threshold = float(lost_threshold)
         self.lost_search = lost_search
         self.clip_margin = float(clip_margin)
-        self.window = hanning_window(meta.feat_size) if hanning else None
+        if window_power is None:
+            window_power = meta.window_power
+        if (isinstance(window_power, bool) or not isinstance(window_power, (int, float))
+                or not math.isfinite(window_power) or window_power < 0):
+            raise ConfigError(f"window_power must be a finite number >= 0 (1: OSTrack's Hanning window), "
+                              f"got {window_power!r}")
+        self.window = hanning_window(meta.feat_size, window_power) if hanning else None
         self._meta = meta
         self._state: _State | None = None
         self._last: TrackResult | None = None

@@ -331,3 +331,27 @@ def test_export_command_stores_the_lost_target_handling(options, expected, tmp_p
     meta = OnnxModel(tmp_path / "out" / "matrack_micro.onnx").metadata
     search = meta.lost_search
     assert (meta.lost_threshold, search and (search.growth, search.max_scale, search.delay)) == expected
+
+
+@pytest.mark.parametrize("value, stored", [(None, None), ("0.5", "0.5"), ("0", "0.0"), ("-0.5", False),
+                                           ("inf", False), ("nan", False)])
+def test_export_cli_window_power(tmp_path, micro_export, value, stored, capsys):
+    from matrack_rt import OnnxModel
+    from matrack_rt.model import save_checkpoint
+
+    model, _ = micro_export
+    save_checkpoint(tmp_path / "m.pt", model)
+    argv = ["--checkpoint", str(tmp_path / "m.pt"), "--out", str(tmp_path / "out")]
+    argv += [] if value is None else [f"--window-power={value}"]
+    if stored is False:
+        with pytest.raises(SystemExit):
+            _export_cli(argv)
+        assert "--window-power must be" in capsys.readouterr().err
+        assert not (tmp_path / "out").exists()  # refused before anything is written
+        return
+    assert _export_cli(argv) == 0
+    for f in ("matrack_micro.onnx", "matrack_micro.ntc.onnx"):
+        props = {p.key: p.value for p in onnx.load(str(tmp_path / "out" / f)).metadata_props}
+        assert props.get("matrack_rt.window_power") == stored  # not stored unless asked: files keep meaning 1
+    g1 = OnnxModel(str(tmp_path / "out" / "matrack_micro.onnx"), providers=["CPUExecutionProvider"])
+    assert g1.metadata.window_power == (1.0 if stored is None else float(stored))
