@@ -33,7 +33,7 @@
 # session 25's sign test over scenes matched by seed; rate, sessions 20-24's pass-rate ratchet) picks its form.
 # WINDOW_POWER (default: none stored = 1, OSTrack's window) stores that Hanning window power in every file the judge
 # writes, the sweep's graph included, so the threshold and search are chosen with the window the files keep
-# (ship_rule_session44.txt rule 46).
+# (ship_rule_session44.txt rule 46). MOTION_LEAD (default: none stored = 0) stores that motion lead likewise (rule 49).
 # The chosen graph's path (the recipe ship_check.py chose) goes to RESULTS/chosen_NAME.txt.
 # With HELDOUT, last, the chosen file, its fp32 file and the shipped int8 file are tracked on HELDOUT with 5
 # restarts (RESULTS/heldout_r5_NAME.txt) and benchmarks/hidden_targets.py reads the chosen file on
@@ -47,8 +47,9 @@ shipped=${SHIPPED:-MATrack-edge-d3b-int8}
 seeds=${DARK_SEEDS:-0 1 2} synth=${SYNTH_EVAL:-data/synth_night_eval}
 dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
 heldout=${HELDOUT:-} recipes=${RECIPES:-int8 int8gates}
-window=()
+window=()  # the runtime settings every exported file stores
 [ -z "${WINDOW_POWER:-}" ] || window=(--window-power "$WINDOW_POWER")
+[ -z "${MOTION_LEAD:-}" ] || window+=(--motion-lead "$MOTION_LEAD")
 declare -A recipe_dir=([int8]=. [int8gates]=gates [int8pc]=pc) recipe_flags=([int8]="" [int8gates]=--fp32-gates [int8pc]=--per-channel)
 for r in $recipes; do
   [ -n "${recipe_dir[$r]:-}" ] || { echo "candidate.sh: unknown recipe '$r' in RECIPES (expected some of ${!recipe_dir[*]})" >&2; exit 2; }

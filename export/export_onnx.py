@@ -4,7 +4,7 @@
     python export/export_onnx.py --config NAME (--checkpoint PATH | --random-init --seed N) --out DIR
                                  [--name FILE_STEM] [--opset 17] [--save-checkpoint] [--lost-threshold T]
                                  [--lost-search GROWTH,MAX_SCALE,DELAY]
-                                 [--update-band LOW,HIGH] [--window-power G]
+                                 [--update-band LOW,HIGH] [--window-power G] [--motion-lead L]
 
 Writes DIR/<stem>.onnx (graph 1: backbone + head) and DIR/<stem>.ntc.onnx (graph 2: NTC); <stem>
 defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the checkpoint exported from.
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     from matrack_rt.errors import ConfigError
     from matrack_rt.model import build_model, load_checkpoint, save_checkpoint
     from matrack_rt.model.export import DEFAULT_OPSET, export_graphs, set_metadata
-    from matrack_rt.session import LostSearch
+    from matrack_rt.session import MAX_MOTION_LEAD, LostSearch
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", choices=sorted(CONFIGS), help="named configuration (checked against the checkpoint)")
@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--update-band", help="NTC update band LOW,HIGH the graphs recommend (default: the config's)")
     ap.add_argument("--window-power", type=float,
                     help="power of the Hanning window the graphs recommend (default: not stored = 1, OSTrack's)")
+    ap.add_argument("--motion-lead", type=float,
+                    help="frames of velocity the search region leads a tracked box by, in [0, 2] (default: not stored = 0)")
     args = ap.parse_args(argv)
 
     if args.checkpoint:
@@ -70,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
         if not (math.isfinite(args.window_power) and args.window_power >= 0):
             ap.error(f"--window-power must be a finite number >= 0, got {args.window_power}")
         extra["matrack_rt.window_power"] = repr(float(args.window_power))
+    if args.motion_lead is not None:
+        if not (math.isfinite(args.motion_lead) and 0 <= args.motion_lead <= MAX_MOTION_LEAD):
+            ap.error(f"--motion-lead must be a number in [0, {MAX_MOTION_LEAD}], got {args.motion_lead}")
+        extra["matrack_rt.motion_lead"] = repr(float(args.motion_lead))
     if args.lost_search:
         try:
             extra.update(LostSearch.parse(args.lost_search).to_props())

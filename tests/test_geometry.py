@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from matrack_rt.geometry import (
-    clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
+    clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, led_box, lost_search_scale,
     scan_centres, update_velocity,
 )
 
@@ -179,3 +179,12 @@ def test_update_velocity(velocity, old, new, frames, expected):
 ])
 def test_coasted_box(lost_frames, coast, expected):
     np.testing.assert_allclose(coasted_box((10, 20, 8, 6), np.array([3.0, -2.0]), lost_frames, coast), expected)
+
+
+@pytest.mark.parametrize("lead, expected", [
+    (0.0, (10, 20, 8, 6)),     # off: the box itself
+    (0.5, (11.5, 19, 8, 6)),   # half a frame's worth of (3, -2)
+    (2.0, (16, 16, 8, 6)),     # the size never moves
+])
+def test_led_box(lead, expected):
+    np.testing.assert_allclose(led_box((10, 20, 8, 6), np.array([3.0, -2.0]), lead), expected)

@@ -260,6 +260,25 @@ def test_window_power_metadata(micro_export, extra, expected):
         assert ModelMetadata.from_props(props, "g1.onnx").window_power == expected
 
 
+@pytest.mark.parametrize("extra, expected", [
+    ({}, 0.0),  # files exported before the key: the region on the last box
+    ({"matrack_rt.motion_lead": "0.5"}, 0.5),
+    ({"matrack_rt.motion_lead": "2.5"}, "motion_lead 2.5"),
+    ({"matrack_rt.motion_lead": "-1"}, "motion_lead -1.0"),
+    ({"matrack_rt.motion_lead": "fast"}, "malformed"),
+])
+def test_motion_lead_metadata(micro_export, extra, expected):
+    from matrack_rt.session import ModelMetadata
+
+    _, g1 = micro_export
+    props = {p.key: p.value for p in onnx.load(str(g1)).metadata_props} | extra
+    if isinstance(expected, str):
+        with pytest.raises(ModelFileError, match=expected):
+            ModelMetadata.from_props(props, "g1.onnx")
+    else:
+        assert ModelMetadata.from_props(props, "g1.onnx").motion_lead == expected
+
+
 @pytest.mark.parametrize("text, name, expected", [
     ("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n\nprocessor\t: 1\nmodel name\t: other\n",
      "model name", "AMD EPYC"),                                     # the first CPU's line

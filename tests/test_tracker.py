@@ -296,6 +296,47 @@ def test_lost_search_coast_moves_the_region_along_the_last_velocity(coast, n_los
     np.testing.assert_allclose(r.box, (bx - w / 2, by - h / 2, w, h), atol=1e-9)
 
 
+RIGHT = (0.9, (2, 3), (0.25, 0.25), 0.9)  # each frame the peak lies (30, 10) px from the region's centre (side 80)
+CAPPED_VX = 20 * 3 / np.sqrt(10)  # a velocity along (3, 1) capped at one side (20 px) a frame: its x part
+
+
+@pytest.mark.parametrize("lead, centres", [
+    (0.0, [100, 130, 160]),                          # the region on the last box: +30 px a frame
+    (1.0, [100, 145, 145 + CAPPED_VX + 30]),         # velocity (15, 5) after frame 1 (momentum 0.5), then capped
+    (0.5, [100, 137.5, 137.5 + CAPPED_VX / 2 + 30]),  # half of it
+])
+def test_motion_lead_centres_the_region_ahead_of_the_box(lead, centres, rng):
+    t = Tracker(ScriptedBackend([RIGHT]), hanning=False, template_updates=False, motion_lead=lead)
+    f = frame(rng, h=120, w=400)
+    t.init(f, (60, 40, 20, 20))
+    got = [t.track(f).box for _ in centres]
+    np.testing.assert_allclose([b[0] + b[2] / 2 for b in got], centres, atol=1e-9)
+
+
+def test_motion_lead_does_not_lead_a_lost_target(rng):
+    """While lost the region stays on the held box (coasting is LostSearch's): found again 30 px on from it."""
+    t = Tracker(ScriptedBackend([RIGHT, RIGHT, GONE, RIGHT]), hanning=False, template_updates=False,
+                lost_threshold=0.2, motion_lead=1.0)
+    f = frame(rng, h=120, w=400)
+    t.init(f, (60, 40, 20, 20))
+    boxes = [t.track(f) for _ in range(4)]
+    assert [r.ok for r in boxes] == [True, True, False, True]
+    assert boxes[2].box == boxes[1].box  # held
+    assert boxes[3].box[0] + boxes[3].box[2] / 2 == pytest.approx(145 + 30)
+
+
+@pytest.mark.parametrize("stored, given, centre", [(0.0, None, 130), (1.0, None, 145), (1.0, 0.0, 130)])
+def test_motion_lead_from_the_metadata(stored, given, centre, rng):
+    backend = ScriptedBackend([RIGHT])
+    backend.metadata = dataclasses.replace(backend.metadata, motion_lead=stored)
+    t = Tracker(backend, hanning=False, template_updates=False, motion_lead=given)
+    f = frame(rng, h=120, w=400)
+    t.init(f, (60, 40, 20, 20))
+    t.track(f)
+    b = t.track(f).box
+    assert b[0] + b[2] / 2 == pytest.approx(centre)
+
+
 def test_lost_search_coast_velocity_counts_the_lost_frames(rng):
     """Found again 30 px on after 2 lost frames: 10 px per frame, not 30, goes into the velocity."""
     at = (0.9, CENTER, (0.25, 0.25), 0.9)   # the box centre stays (peak cell (2, 2) = the region's centre + 10 px)
@@ -426,6 +467,10 @@ def test_template_updates_off_never_runs_the_ntc(rng):
         ({"window_power": -1}, "window_power"),
         ({"window_power": float("nan")}, "window_power"),
         ({"window_power": "flat"}, "window_power"),
+        ({"motion_lead": -0.5}, "motion_lead"),
+        ({"motion_lead": 2.5}, "motion_lead"),
+        ({"motion_lead": float("inf")}, "motion_lead"),
+        ({"motion_lead": True}, "motion_lead"),
         ({"clip_margin": -1}, "clip_margin"),
     ],
 )

@@ -84,6 +84,17 @@ def coasted_box(box, velocity: np.ndarray, lost_frames: int, coast: int) -> np.n
     return np.array([b[0] + shift[0], b[1] + shift[1], b[2], b[3]])
 
 
+def led_box(box, velocity: np.ndarray, lead: float) -> np.ndarray:
+    """Where to centre the search region while the target is tracked: ``box`` moved on by ``lead`` x the
+    centre's ``velocity`` (px per frame), a constant-velocity guess of where it is now (ours; OSTrack centres
+    on the last box). ``lead`` 0: ``box`` itself."""
+    b = np.asarray(box, np.float64)
+    if lead == 0:
+        return b
+    shift = float(lead) * np.asarray(velocity, np.float64)
+    return np.array([b[0] + shift[0], b[1] + shift[1], b[2], b[3]])
+
+
 def scan_centres(width: int, height: int, side: float, overlap: float = 0.25) -> list[tuple[float, float]]:
     """Centres of square regions of ``side`` px that tile a ``width`` x ``height`` frame row by row,
     neighbours overlapping by ``overlap`` of a side (one centre on an axis the side already covers).

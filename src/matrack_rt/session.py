@@ -23,6 +23,7 @@ from .graph_io import (
     ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
 )
 
+MAX_MOTION_LEAD = 2.0  # frames of velocity the search region may lead the box by (beyond: a guess, not a lead)
 _SKIP_PROVIDERS = {"AzureExecutionProvider"}  # remote inference, never a local default
 
 
@@ -144,6 +145,7 @@ class ModelMetadata:
     template_min_side: int = 0  # optional key, as search_min_side
     lost_search: LostSearch | None = None  # optional: how a lost target is searched for
     window_power: float = 1.0  # optional key: the Hanning window's power (files exported before it: OSTrack's, 1)
+    motion_lead: float = 0.0  # optional key: how far the search region leads the box along its velocity (0: none)
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str) -> ModelMetadata:
@@ -175,6 +177,7 @@ class ModelMetadata:
                 template_min_side=int(props.get("matrack_rt.template_min_side", "0")),
                 lost_search=LostSearch.from_props(props),
                 window_power=float(props.get("matrack_rt.window_power", "1.0")),
+                motion_lead=float(props.get("matrack_rt.motion_lead", "0.0")),
             )
         except ValueError as exc:
             raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc
@@ -183,6 +186,9 @@ class ModelMetadata:
                 raise ModelFileError(f"{source}: {key} {getattr(meta, key)} < 0 in metadata")
         if not math.isfinite(meta.window_power) or meta.window_power < 0:
             raise ModelFileError(f"{source}: window_power {meta.window_power} in metadata, expected a finite number >= 0")
+        if not (math.isfinite(meta.motion_lead) and 0 <= meta.motion_lead <= MAX_MOTION_LEAD):
+            raise ModelFileError(f"{source}: motion_lead {meta.motion_lead} in metadata, expected a number in "
+                                 f"[0, {MAX_MOTION_LEAD}]")
         if meta.feat_size * meta.output_stride != meta.search_size:
             raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
         return meta

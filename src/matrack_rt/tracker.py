@@ -27,10 +27,10 @@ from .errors import (
     NotInitializedError,
 )
 from .geometry import (
-    CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, lost_search_scale,
-    rect_from_box, scan_centres, update_velocity,
+    CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, led_box,
+    lost_search_scale, rect_from_box, scan_centres, update_velocity,
 )
-from .session import LostSearch, ModelMetadata, OnnxModel, encode_templates
+from .session import MAX_MOTION_LEAD, LostSearch, ModelMetadata, OnnxModel, encode_templates
 
 # The int8 variant (dynamic int8 MatMuls): its AUC is within about a point of the fp32 graph
 # (58.3 vs 58.8 on dev/ one pass, 50.2 vs 50.7 with 5 restarts, 52.9 vs 51.8 synthetic) and it is
@@ -102,7 +102,7 @@ class _State:
     last_check: int  # frame of the last NTC run (or of init)
     frame_shape: tuple[int, int]
     lost_frames: int = 0  # consecutive frames with ok False: how far the search region has widened
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))  # centre px/frame, kept only when coasting
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))  # centre px/frame, kept when coasting or leading
 
 
 def as_bgr_frame(frame) -> np.ndarray:
@@ -178,6 +178,10 @@ class Tracker:
         hanning: multiply the score map by a Hanning window before taking the peak.
         window_power: the window's power (1: OSTrack's Hanning window; below 1 flatter, 0: none).
             Default: the model's metadata (``matrack_rt.window_power``), else 1.
+        motion_lead: while the target is tracked, centre the search region on the last box moved on by
+            this many frames of the centre's velocity (an exponential average of its steps, at most one
+            side per frame); 0: on the last box (OSTrack). In [0, 2]. Default: the model's metadata
+            (``matrack_rt.motion_lead``), else 0.
         update_band: NTC band ``(low, high)``; the dynamic template is replaced when
             low <= s_c <= high. Default: the model's metadata (the shipped model: the paper's
             (0.3, 0.8); the configuration default is (0.5, 1.0)).
@@ -203,7 +207,7 @@ class Tracker:
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
                  lost_threshold: float | None = None, clip_margin: float = 2.0,
                  template_updates: bool = True, lost_search: LostSearch | None = None,
-                 window_power: float | None = None) -> None:
+                 window_power: float | None = None, motion_lead: float | None = None) -> None:
         if model is None and ntc_model is None and providers is None and intra_op_threads is None:
             from .backends import engine_model
 
@@ -249,6 +253,13 @@ class Tracker:
             raise ConfigError(f"window_power must be a finite number >= 0 (1: OSTrack's Hanning window), "
                               f"got {window_power!r}")
         self.window = hanning_window(meta.feat_size, window_power) if hanning else None
+        if motion_lead is None:
+            motion_lead = meta.motion_lead
+        if (isinstance(motion_lead, bool) or not isinstance(motion_lead, (int, float))
+                or not math.isfinite(motion_lead) or not 0 <= motion_lead <= MAX_MOTION_LEAD):
+            raise ConfigError(f"motion_lead must be a number in [0, {MAX_MOTION_LEAD}] (frames of velocity the search "
+                              f"region leads the box by; 0: none), got {motion_lead!r}")
+        self.motion_lead = float(motion_lead)
         self._meta = meta
         self._state: _State | None = None
         self._last: TrackResult | None = None
@@ -280,7 +291,10 @@ class Tracker:
         ls = self.lost_search
         scanning = ls.scan > 0 and st.lost_frames >= ls.scan
         widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
-        centre = coasted_box(st.box, st.velocity, st.lost_frames, ls.coast) if ls.coast else st.box
+        if st.lost_frames == 0:
+            centre = led_box(st.box, st.velocity, self.motion_lead)
+        else:
+            centre = coasted_box(st.box, st.velocity, st.lost_frames, ls.coast) if ls.coast else st.box
         info = search_region(centre, m, widen)
         # the window stays on a widened region: measured on dev/ and a synthetic validation set,
         # dropping it there let look-alikes far from the last box win more often
@@ -308,7 +322,7 @@ class Tracker:
                 tokens, updated = candidate_tokens, True
             last_check = index
         velocity = st.velocity
-        if ok and ls.coast:  # over the frames since the last box found, the lost ones included
+        if ok and (ls.coast or self.motion_lead):  # over the frames since the last box found, the lost ones included
             velocity = update_velocity(st.velocity, st.box, new_box, st.lost_frames + 1)
         self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check,
                               lost_frames=0 if ok else st.lost_frames + 1, velocity=velocity)

@@ -333,25 +333,29 @@ def test_export_command_stores_the_lost_target_handling(options, expected, tmp_p
     assert (meta.lost_threshold, search and (search.growth, search.max_scale, search.delay)) == expected
 
 
+@pytest.mark.parametrize("flag, key, field, default", [
+    ("--window-power", "matrack_rt.window_power", "window_power", 1.0),
+    ("--motion-lead", "matrack_rt.motion_lead", "motion_lead", 0.0),
+])
 @pytest.mark.parametrize("value, stored", [(None, None), ("0.5", "0.5"), ("0", "0.0"), ("-0.5", False),
                                            ("inf", False), ("nan", False)])
-def test_export_cli_window_power(tmp_path, micro_export, value, stored, capsys):
+def test_export_cli_runtime_settings(tmp_path, micro_export, flag, key, field, default, value, stored, capsys):
     from matrack_rt import OnnxModel
     from matrack_rt.model import save_checkpoint
 
     model, _ = micro_export
     save_checkpoint(tmp_path / "m.pt", model)
     argv = ["--checkpoint", str(tmp_path / "m.pt"), "--out", str(tmp_path / "out")]
-    argv += [] if value is None else [f"--window-power={value}"]
+    argv += [] if value is None else [f"{flag}={value}"]
     if stored is False:
         with pytest.raises(SystemExit):
             _export_cli(argv)
-        assert "--window-power must be" in capsys.readouterr().err
+        assert f"{flag} must be" in capsys.readouterr().err
         assert not (tmp_path / "out").exists()  # refused before anything is written
         return
     assert _export_cli(argv) == 0
     for f in ("matrack_micro.onnx", "matrack_micro.ntc.onnx"):
         props = {p.key: p.value for p in onnx.load(str(tmp_path / "out" / f)).metadata_props}
-        assert props.get("matrack_rt.window_power") == stored  # not stored unless asked: files keep meaning 1
+        assert props.get(key) == stored  # not stored unless asked: older files keep their meaning
     g1 = OnnxModel(str(tmp_path / "out" / "matrack_micro.onnx"), providers=["CPUExecutionProvider"])
-    assert g1.metadata.window_power == (1.0 if stored is None else float(stored))
+    assert getattr(g1.metadata, field) == (default if stored is None else float(stored))
