@@ -75,6 +75,18 @@ grep -qwE 'amx_bf16|avx512_bf16' /proc/cpuinfo && engines=openvino-bf16,openvino
 python benchmarks/engine_drift.py models/matrack_edge.onnx --engines $engines --restarts 5  # the read of deviation 26
 python -m matrack_rt.train --compact $ck checkpoints/edge_d2n.pt
 
+# 2b. session 44's default replaces those files: the 112 px line's stage d2n112sd10 (configs/edge_d2n112sd.toml
+#     records its history; compact checkpoints/edge_d2n112sd10_s40.pt, trained on from the step-64,500 weights above
+#     in sessions 32-40) judged with the motion lead stored and the every-MatMul int8 recipe
+#     (ship_rule_session44.txt rules 47 and 50; runs as runs/judge_s44.sh did, with the session-30 files as SHIPPED)
+SHIPPED=MATrack-edge-d3b-int8 RECIPES=int8 DRIFT_SETS=dev_r20,synth HELDOUT=data/synth_night_eval MOTION_LEAD=0.5 \
+LOST_THRESHOLDS=0,0.1,0.2,0.3,0.4,0.5 INCUMBENT_THRESHOLD=0.1 INCUMBENT_SEARCH=1.5:3:10 INCUMBENT_MARGIN=1.0 \
+LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1.5:3:10:0.3:20,1.5:3:10:0.5,1.5:2:0,1.5:2:3:0.3,1.5:2:10:0.3,1.5:2:10:0.5:20,1.5:3:10:0:0:3,1.5:3:10:0:0:5 \
+  bash benchmarks/candidate.sh checkpoints/edge_d2n112sd10_s40.pt d2n112sd10lead
+cp runs/cand_d2n112sd10lead/matrack_edge.onnx runs/cand_d2n112sd10lead/matrack_edge.ntc.onnx \
+   runs/cand_d2n112sd10lead/matrack_edge.int8.onnx runs/cand_d2n112sd10lead/matrack_edge.int8.ntc.onnx models/
+python benchmarks/engine_drift.py models/matrack_edge.onnx --engines $engines --restarts 5  # not yet run in session 44
+
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
 #    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set
 #    (evaluation seeds, never trained on); the previous model re-exported as in step 5

@@ -229,6 +229,12 @@ GROWTH, MAX, DELAY = (f"matrack_rt.lost_search_{k}" for k in ("growth", "max_sca
     ({GROWTH: "1.5", MAX: "3", DELAY: "1.5"}, "malformed"),
 ])
 def test_lost_search_metadata(micro_export, extra, expected):
+    check_metadata_field(micro_export, extra, "lost_search", expected)
+
+
+def check_metadata_field(micro_export, extra: dict, field: str, expected) -> None:
+    """The micro graph's metadata with ``extra`` keys read back: ``field`` equals ``expected``, or, when
+    ``expected`` is a string, reading it fails with a message matching it."""
     from matrack_rt.session import ModelMetadata
 
     _, g1 = micro_export
@@ -237,46 +243,27 @@ def test_lost_search_metadata(micro_export, extra, expected):
         with pytest.raises(ModelFileError, match=expected):
             ModelMetadata.from_props(props, "g1.onnx")
     else:
-        assert ModelMetadata.from_props(props, "g1.onnx").lost_search == expected
+        assert getattr(ModelMetadata.from_props(props, "g1.onnx"), field) == expected
 
 
-@pytest.mark.parametrize("extra, expected", [
-    ({}, 1.0),  # files exported before the key: OSTrack's window
-    ({"matrack_rt.window_power": "0.5"}, 0.5),
-    ({"matrack_rt.window_power": "0.0"}, 0.0),
-    ({"matrack_rt.window_power": "-1"}, "window_power -1.0"),
-    ({"matrack_rt.window_power": "nan"}, "window_power nan"),
-    ({"matrack_rt.window_power": "soft"}, "malformed"),
+WINDOW, LEAD = "matrack_rt.window_power", "matrack_rt.motion_lead"
+
+
+@pytest.mark.parametrize("extra, field, expected", [
+    ({}, "window_power", 1.0),  # files exported before the key: OSTrack's window
+    ({WINDOW: "0.5"}, "window_power", 0.5),
+    ({WINDOW: "0.0"}, "window_power", 0.0),
+    ({WINDOW: "-1"}, "window_power", "window_power -1.0"),
+    ({WINDOW: "nan"}, "window_power", "window_power nan"),
+    ({WINDOW: "soft"}, "window_power", "malformed"),
+    ({}, "motion_lead", 0.0),  # files exported before the key: the region on the last box
+    ({LEAD: "0.5"}, "motion_lead", 0.5),
+    ({LEAD: "2.5"}, "motion_lead", "motion_lead 2.5"),
+    ({LEAD: "-1"}, "motion_lead", "motion_lead -1.0"),
+    ({LEAD: "fast"}, "motion_lead", "malformed"),
 ])
-def test_window_power_metadata(micro_export, extra, expected):
-    from matrack_rt.session import ModelMetadata
-
-    _, g1 = micro_export
-    props = {p.key: p.value for p in onnx.load(str(g1)).metadata_props} | extra
-    if isinstance(expected, str):
-        with pytest.raises(ModelFileError, match=expected):
-            ModelMetadata.from_props(props, "g1.onnx")
-    else:
-        assert ModelMetadata.from_props(props, "g1.onnx").window_power == expected
-
-
-@pytest.mark.parametrize("extra, expected", [
-    ({}, 0.0),  # files exported before the key: the region on the last box
-    ({"matrack_rt.motion_lead": "0.5"}, 0.5),
-    ({"matrack_rt.motion_lead": "2.5"}, "motion_lead 2.5"),
-    ({"matrack_rt.motion_lead": "-1"}, "motion_lead -1.0"),
-    ({"matrack_rt.motion_lead": "fast"}, "malformed"),
-])
-def test_motion_lead_metadata(micro_export, extra, expected):
-    from matrack_rt.session import ModelMetadata
-
-    _, g1 = micro_export
-    props = {p.key: p.value for p in onnx.load(str(g1)).metadata_props} | extra
-    if isinstance(expected, str):
-        with pytest.raises(ModelFileError, match=expected):
-            ModelMetadata.from_props(props, "g1.onnx")
-    else:
-        assert ModelMetadata.from_props(props, "g1.onnx").motion_lead == expected
+def test_runtime_setting_metadata(micro_export, extra, field, expected):
+    check_metadata_field(micro_export, extra, field, expected)
 
 
 @pytest.mark.parametrize("text, name, expected", [
