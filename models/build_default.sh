@@ -85,7 +85,7 @@ LOST_SEARCHES=1:1:0,1.5:3:0,1.5:3:3,1.5:3:10,1.5:3:3:0.3,1.5:3:10:0.3,1.5:3:10:0
   bash benchmarks/candidate.sh checkpoints/edge_d2n112sd10_s40.pt d2n112sd10lead
 cp runs/cand_d2n112sd10lead/matrack_edge.onnx runs/cand_d2n112sd10lead/matrack_edge.ntc.onnx \
    runs/cand_d2n112sd10lead/matrack_edge.int8.onnx runs/cand_d2n112sd10lead/matrack_edge.int8.ntc.onnx models/
-python benchmarks/engine_drift.py models/matrack_edge.onnx --engines $engines --restarts 5  # not yet run in session 44
+python benchmarks/engine_drift.py models/matrack_edge.onnx --engines $engines --restarts 5  # session 44: openvino-f32
 
 # 3. one-pass evaluation, every tracker on the same frames: dev/ as it is, dev/ darkened by the
 #    low-light model (seed 0, and seeds 1 and 2 to see the noise), the held-out synthetic night set
