@@ -13,7 +13,6 @@ defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the che
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -25,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     from matrack_rt.errors import ConfigError
     from matrack_rt.model import build_model, load_checkpoint, save_checkpoint
     from matrack_rt.model.export import DEFAULT_OPSET, export_graphs, set_metadata
-    from matrack_rt.session import MAX_MOTION_LEAD, LostSearch
+    from matrack_rt.session import LostSearch, check_runtime_setting
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", choices=sorted(CONFIGS), help="named configuration (checked against the checkpoint)")
@@ -68,14 +67,12 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= args.lost_threshold < 1:
             ap.error(f"--lost-threshold must be in [0, 1), got {args.lost_threshold}")
         extra["matrack_rt.lost_threshold"] = repr(float(args.lost_threshold))
-    if args.window_power is not None:
-        if not (math.isfinite(args.window_power) and args.window_power >= 0):
-            ap.error(f"--window-power must be a finite number >= 0, got {args.window_power}")
-        extra["matrack_rt.window_power"] = repr(float(args.window_power))
-    if args.motion_lead is not None:
-        if not (math.isfinite(args.motion_lead) and 0 <= args.motion_lead <= MAX_MOTION_LEAD):
-            ap.error(f"--motion-lead must be a number in [0, {MAX_MOTION_LEAD}], got {args.motion_lead}")
-        extra["matrack_rt.motion_lead"] = repr(float(args.motion_lead))
+    for key in ("window_power", "motion_lead"):
+        if getattr(args, key) is not None:
+            try:
+                extra[f"matrack_rt.{key}"] = repr(check_runtime_setting(key, getattr(args, key)))
+            except ConfigError as exc:
+                ap.error(f"--{key.replace('_', '-')}: {exc}")
     if args.lost_search:
         try:
             extra.update(LostSearch.parse(args.lost_search).to_props())

@@ -253,13 +253,13 @@ WINDOW, LEAD = "matrack_rt.window_power", "matrack_rt.motion_lead"
     ({}, "window_power", 1.0),  # files exported before the key: OSTrack's window
     ({WINDOW: "0.5"}, "window_power", 0.5),
     ({WINDOW: "0.0"}, "window_power", 0.0),
-    ({WINDOW: "-1"}, "window_power", "window_power -1.0"),
-    ({WINDOW: "nan"}, "window_power", "window_power nan"),
+    ({WINDOW: "-1"}, "window_power", "window_power must be a finite number >= 0"),
+    ({WINDOW: "nan"}, "window_power", "window_power must be"),
     ({WINDOW: "soft"}, "window_power", "malformed"),
     ({}, "motion_lead", 0.0),  # files exported before the key: the region on the last box
     ({LEAD: "0.5"}, "motion_lead", 0.5),
-    ({LEAD: "2.5"}, "motion_lead", "motion_lead 2.5"),
-    ({LEAD: "-1"}, "motion_lead", "motion_lead -1.0"),
+    ({LEAD: "2.5"}, "motion_lead", r"motion_lead must be a finite number in \[0, 2\]"),
+    ({LEAD: "-1"}, "motion_lead", "motion_lead must be"),
     ({LEAD: "fast"}, "motion_lead", "malformed"),
 ])
 def test_runtime_setting_metadata(micro_export, extra, field, expected):

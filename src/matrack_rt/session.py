@@ -23,7 +23,24 @@ from .graph_io import (
     ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
 )
 
-MAX_MOTION_LEAD = 2.0  # frames of velocity the search region may lead the box by (beyond: a guess, not a lead)
+# Runtime settings a graph's metadata may recommend (key matrack_rt.<name>) and Tracker takes: the upper bound of
+# each (the lower is 0) and what it means. A lead beyond 2 frames of velocity is a guess, not a lead.
+RUNTIME_SETTINGS = {
+    "window_power": (math.inf, "the Hanning window's power; 1: OSTrack's window, 0: none"),
+    "motion_lead": (2.0, "frames of velocity the search region leads a tracked box by; 0: none"),
+}
+
+
+def check_runtime_setting(name: str, value) -> float:
+    """``value`` of the runtime setting ``name`` (RUNTIME_SETTINGS) as a float, or ConfigError saying what is expected."""
+    high, meaning = RUNTIME_SETTINGS[name]
+    if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+            or not 0 <= value <= high):
+        bound = ">= 0" if high == math.inf else f"in [0, {high:g}]"
+        raise ConfigError(f"{name} must be a finite number {bound} ({meaning}), got {value!r}")
+    return float(value)
+
+
 _SKIP_PROVIDERS = {"AzureExecutionProvider"}  # remote inference, never a local default
 
 
@@ -184,11 +201,11 @@ class ModelMetadata:
         for key in ("search_min_side", "template_min_side"):
             if getattr(meta, key) < 0:
                 raise ModelFileError(f"{source}: {key} {getattr(meta, key)} < 0 in metadata")
-        if not math.isfinite(meta.window_power) or meta.window_power < 0:
-            raise ModelFileError(f"{source}: window_power {meta.window_power} in metadata, expected a finite number >= 0")
-        if not (math.isfinite(meta.motion_lead) and 0 <= meta.motion_lead <= MAX_MOTION_LEAD):
-            raise ModelFileError(f"{source}: motion_lead {meta.motion_lead} in metadata, expected a number in "
-                                 f"[0, {MAX_MOTION_LEAD}]")
+        for key in RUNTIME_SETTINGS:
+            try:
+                check_runtime_setting(key, getattr(meta, key))
+            except ConfigError as exc:
+                raise ModelFileError(f"{source}: metadata {exc}") from exc
         if meta.feat_size * meta.output_stride != meta.search_size:
             raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
         return meta

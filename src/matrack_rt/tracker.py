@@ -30,7 +30,7 @@ from .geometry import (
     CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, led_box,
     lost_search_scale, rect_from_box, scan_centres, update_velocity,
 )
-from .session import MAX_MOTION_LEAD, LostSearch, ModelMetadata, OnnxModel, encode_templates
+from .session import LostSearch, ModelMetadata, OnnxModel, check_runtime_setting, encode_templates
 
 # The int8 variant (dynamic int8 MatMuls): its AUC is within about a point of the fp32 graph
 # (58.3 vs 58.8 on dev/ one pass, 50.2 vs 50.7 with 5 restarts, 52.9 vs 51.8 synthetic) and it is
@@ -246,20 +246,9 @@ class Tracker:
         self.lost_threshold = float(lost_threshold)
         self.lost_search = lost_search
         self.clip_margin = float(clip_margin)
-        if window_power is None:
-            window_power = meta.window_power
-        if (isinstance(window_power, bool) or not isinstance(window_power, (int, float))
-                or not math.isfinite(window_power) or window_power < 0):
-            raise ConfigError(f"window_power must be a finite number >= 0 (1: OSTrack's Hanning window), "
-                              f"got {window_power!r}")
-        self.window = hanning_window(meta.feat_size, window_power) if hanning else None
-        if motion_lead is None:
-            motion_lead = meta.motion_lead
-        if (isinstance(motion_lead, bool) or not isinstance(motion_lead, (int, float))
-                or not math.isfinite(motion_lead) or not 0 <= motion_lead <= MAX_MOTION_LEAD):
-            raise ConfigError(f"motion_lead must be a number in [0, {MAX_MOTION_LEAD}] (frames of velocity the search "
-                              f"region leads the box by; 0: none), got {motion_lead!r}")
-        self.motion_lead = float(motion_lead)
+        power = check_runtime_setting("window_power", meta.window_power if window_power is None else window_power)
+        self.window = hanning_window(meta.feat_size, power) if hanning else None
+        self.motion_lead = check_runtime_setting("motion_lead", meta.motion_lead if motion_lead is None else motion_lead)
         self._meta = meta
         self._state: _State | None = None
         self._last: TrackResult | None = None

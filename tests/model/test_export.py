@@ -350,7 +350,7 @@ def test_export_cli_runtime_settings(tmp_path, micro_export, flag, key, field, d
     if stored is False:
         with pytest.raises(SystemExit):
             _export_cli(argv)
-        assert f"{flag} must be" in capsys.readouterr().err
+        assert f"{flag}: {field} must be" in capsys.readouterr().err
         assert not (tmp_path / "out").exists()  # refused before anything is written
         return
     assert _export_cli(argv) == 0
