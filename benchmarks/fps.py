@@ -15,7 +15,8 @@ host that slows down mid-run slows every row alike, and ``*_by_round`` ratios co
 close together. In the same run: the torch reference model (eager, same frames, same tracker logic) and,
 optionally, OpenCV's TrackerNano with the NanoTrack v2 files, so every ratio comes from one run.
 ``--configs`` adds a table of the named configurations (random weights: speed does not depend on
-them) with GFLOPs and the fraction of this machine's measured fp32 MatMul peak each reaches.
+them) with GFLOPs and the fraction of this machine's measured fp32 MatMul peak each reaches; graph 1
+in onnxruntime and the torch model take turns (``--config-rounds``), ``ort_vs_torch_by_round`` their ratio.
 ``--drift-sequences K`` adds the AUC of each precision variant on K held-out synthetic sequences.
 ``--threads default`` is what ``Tracker()`` picks by itself; ``--baseline-model`` runs another
 model's variants in the same run; ``summary`` in the JSON names the best row, the default's share
@@ -39,9 +40,13 @@ import numpy as np
 import onnxruntime as ort
 
 from matrack_rt import ModelFileError, OnnxModel, Tracker, default_model_path
+from matrack_rt.config import CONFIGS
 from matrack_rt.geometry import crop, crop_info, decode_peak
 from matrack_rt.graph_io import ntc_path_for
 from matrack_rt.session import CPU_DISABLED_OPTIMIZERS, cpuinfo_field
+
+# what OpenCV uses in this process before any engine pins it (OpenCVDnnBackend(threads=) sets it process-wide)
+OPENCV_DEFAULT_THREADS = cv2.getNumThreads()
 
 VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8h": ".int8h", "int8s": ".int8s", "fp16": ".fp16"}
 
@@ -123,7 +128,15 @@ class ClipRow:
     """One timed row: a tracker on the clip (cycled, re-initialised at its end), tracked in chunks so
     that rows can take turns (``--rounds``). Rows measured one after another on a shared host read its
     drift as differences between rows; taking turns spreads every row over the whole run, and the
-    per-round figures give each ratio from frames timed minutes, not tens of minutes, apart."""
+    per-round figures give each ratio from frames timed minutes, not tens of minutes, apart.
+
+    OpenCV's thread pool is process-wide and every row uses it (the crop; NanoTrack runs on cv2.dnn), so
+    each row sets its own count before its frames: ``opencv_threads``, OpenCV's own default unless the
+    row's engine is OpenCV DNN pinned to a count. Before session 45 the OpenCV DNN row's
+    ``cv2.setNumThreads(1)`` held for the whole run: NanoTrack and every crop ran on one OpenCV thread
+    whenever ``--backends opencv`` was given (NanoTrack 180 FPS beside it, 208 without, sessions 44-45)."""
+
+    opencv_threads = OPENCV_DEFAULT_THREADS
 
     def __init__(self, frames, box, warmup: int) -> None:
         self.frames, self.box, self.seq, self.i = frames, box, frames[1:], 0
@@ -143,6 +156,7 @@ class ClipRow:
         raise NotImplementedError
 
     def _advance(self, n: int, record: bool) -> list[float]:
+        cv2.setNumThreads(self.opencv_threads)
         out = []
         for _ in range(n):
             if self.i and self.i % len(self.seq) == 0:
@@ -178,6 +192,8 @@ class TrackerRow(ClipRow):
 
     def __init__(self, backend, frames, box, warmup: int, **options) -> None:
         self.backend, self.timed = backend, TimedBackend(backend)
+        if getattr(backend, "name", "") == "opencv" and getattr(backend, "threads", None):
+            self.opencv_threads = backend.threads  # the count the OpenCV DNN engine was built for
         self.tracker = Tracker(self.timed, **options)
         self.g1: list[float] = []
         self.ntc: list[float] = []
@@ -327,7 +343,32 @@ def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 20) -> float:
     return 2 * size ** 3 * reps / (time.perf_counter() - t) / 1e9
 
 
-def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
+def side_by_side(calls: dict, n: int, rounds: int, settle_s: float = 0.0) -> dict[str, dict]:
+    """Run each of ``calls`` (name -> no-argument callable) ``n`` times, split into ``rounds`` turns
+    (:func:`chunks`, a fresh :func:`turn_order` each round, an untimed ``settle_s`` pause after each
+    turn), so that a ratio of two calls compares runs timed close together (:func:`round_ratio`).
+    Returns per name: ``fps`` over all its runs and ``round_fps``, one reading per round."""
+    if n < rounds or rounds < 1:
+        raise ValueError(f"need at least one run per round: n={n}, rounds={rounds}")
+    names = list(calls)
+    plan = chunks(n, rounds)
+    spent = {k: 0.0 for k in names}
+    per_round: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(rounds):
+        for j in turn_order(len(names), r):
+            k = names[j]
+            t = time.perf_counter()
+            for _ in range(plan[r]):
+                calls[k]()
+            dt = time.perf_counter() - t
+            spent[k] += dt
+            per_round[k].append(plan[r] / dt)
+            if settle_s:
+                time.sleep(settle_s)
+    return {k: {"fps": n / spent[k], "round_fps": per_round[k]} for k in names}
+
+
+def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 5, settle_s: float = 0.2) -> list[dict]:
     import torch
 
     from matrack_rt.model import build_model, count_parameters
@@ -338,6 +379,7 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
     # fraction computed from one early reading would say more about the host than about the graph.
     peaks = [matmul_peak_gflops(threads)]
     rows = []
+    torch.set_num_threads(threads)
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
             model = build_model(name, seed=0).eval()
@@ -349,30 +391,36 @@ def bench_configs(names: list[str], threads: int, frames: int) -> list[dict]:
                 tokens = model.encode_templates(crops["template_static"], crops["template_dynamic"])
             tin = {"template_tokens": tokens, "search": crops["search"]}
             ins = {k: v.numpy() for k, v in tin.items()}
-            n = frames if model.config.embed_dim < 768 else max(5, frames // 10)
-            for _ in range(3):
-                om.run_graph1(**ins)
-            t = time.perf_counter()
-            for _ in range(n):
-                om.run_graph1(**ins)
-            ort_s = (time.perf_counter() - t) / n
-            torch.set_num_threads(threads)
-            with torch.no_grad():
-                model.predict_tokens(**tin)
-                t = time.perf_counter()
-                for _ in range(max(3, n // 4)):
+            # ViT-B runs about one frame a second here: a tenth of the frames, one or more per round
+            n = max(rounds, frames if model.config.embed_dim < 768 else frames // 10)
+
+            def torch_call():
+                with torch.no_grad():
                     model.predict_tokens(**tin)
-                torch_s = (time.perf_counter() - t) / max(3, n // 4)
+
+            engines = {"ort": lambda: om.run_graph1(**ins), "torch": torch_call}
+            for call in engines.values():  # warm-up, untimed
+                for _ in range(2):
+                    call()
+            # The two engines take turns (session 44's 0.8 vs 1.0 FPS for base came from 5 onnxruntime
+            # frames, then 3 torch frames, timed apart on a drifting host; interleaved, the same graphs
+            # read onnxruntime 1.13x torch)
+            timed = side_by_side(engines, n, rounds, settle_s)
+            ort_fps, torch_fps = timed["ort"]["fps"], timed["torch"]["fps"]
             gflops = flops / 1e9
             peaks.append(matmul_peak_gflops(threads))
             peak = float(np.mean(peaks[-2:]))  # the readings just before and just after this row
             rows.append({"config": name, "params_m": count_parameters(model) / 1e6, "gflops": gflops,
-                         "tokens": model.config.layout.total, "ort_fps": 1 / ort_s, "torch_fps": 1 / torch_s,
-                         "ort_fraction_of_peak": gflops / ort_s / peak, "matmul_peak_gflops": peak,
+                         "tokens": model.config.layout.total, "frames": n, "ort_fps": ort_fps, "torch_fps": torch_fps,
+                         "ort_round_fps": timed["ort"]["round_fps"], "torch_round_fps": timed["torch"]["round_fps"],
+                         "ort_vs_torch_by_round": round_ratio(timed["ort"], timed["torch"]),
+                         "ort_fraction_of_peak": gflops * ort_fps / peak, "matmul_peak_gflops": peak,
                          "matmul_peak_readings": peaks[-2:], "threads": threads})
-            print(f"  {name:<6} {rows[-1]['params_m']:6.1f}M {gflops:7.2f} GFLOPs  ort {1 / ort_s:7.1f} FPS "
-                  f"({100 * rows[-1]['ort_fraction_of_peak']:.0f}% of {peak:.0f} GFLOP/s)  torch {1 / torch_s:6.1f} FPS",
-                  flush=True)
+            ratio = rows[-1]["ort_vs_torch_by_round"]
+            ci = f" [{ratio['median_ci95'][0]:.2f}-{ratio['median_ci95'][1]:.2f}]" if "median_ci95" in ratio else ""
+            print(f"  {name:<6} {rows[-1]['params_m']:6.1f}M {gflops:7.2f} GFLOPs  ort {ort_fps:7.1f} FPS "
+                  f"({100 * rows[-1]['ort_fraction_of_peak']:.0f}% of {peak:.0f} GFLOP/s)  torch {torch_fps:6.1f} FPS  "
+                  f"ort/torch {ratio['median']:.2f}x by round{ci}", flush=True)
             del om, model
     return rows
 
@@ -533,6 +581,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--peer-nanotrack", help="folder with NanoTrack v2's backbone/head ONNX for cv2.TrackerNano")
     ap.add_argument("--configs", help="also benchmark these named configurations (random weights)")
     ap.add_argument("--config-frames", type=int, default=50)
+    ap.add_argument("--config-rounds", type=int, default=10,
+                    help="turns onnxruntime and torch take per configuration (base: at least one frame each)")
     ap.add_argument("--drift-sequences", type=int, default=0, help="AUC of each variant on K held-out synthetic sequences")
     ap.add_argument("--ablations", action="store_true", help="also measure the alternatives the runtime rejected")
     ap.add_argument("--raw-graphs", help="comma-separated [label=]path of graph-1 files to time alone beside the "
@@ -544,6 +594,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--settle-ms must be >= 0, got {args.settle_ms}")
     if args.rounds < 1 or args.frames < 1:
         ap.error(f"--rounds and --frames must be at least 1, got {args.rounds} and {args.frames}")
+    if args.configs and (args.config_rounds < 1 or args.config_frames < 1):
+        ap.error(f"--config-rounds and --config-frames must be at least 1, got {args.config_rounds} and {args.config_frames}")
+    for name in args.configs.split(",") if args.configs else ():
+        if name not in CONFIGS:
+            ap.error(f"--configs: unknown configuration {name!r}; expected names from {sorted(CONFIGS)}")
 
     def split_variant(path: Path) -> tuple[Path, str]:
         """(the pair's fp32 graph, the variant ``path`` is)."""
@@ -714,7 +769,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.configs:
         nmax = max(t for t in threads if t) if any(threads) else 1
         print(f"configurations ({nmax} threads, graph 1 only, random weights):")
-        report["configs"] = bench_configs(args.configs.split(","), nmax, args.config_frames)
+        report["configs"] = bench_configs(args.configs.split(","), nmax, args.config_frames, args.config_rounds,
+                                           args.settle_ms / 1000)
     if args.ablations:
         report["ablations"] = ablations(model, frames, box, max([t for t in threads if t] or [1]), args.frames)
         print("ablations: " + ", ".join(f"{k} {v:.2f}" for k, v in report["ablations"].items()))

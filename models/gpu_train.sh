@@ -3,25 +3,30 @@
 # needs it. Prepared here, not yet run (no GPU was lent to the session that wrote it).
 #   here:        python models/pack_gpu_data.py gpu_data        # < 64 MiB, see the script
 #   device call: bash models/gpu_train.sh gpu_data "$OUT"        # carry gpu_data; timeout ~600 s
-# Resumes from $CKPT (default checkpoints/edge_d2n.pt, the shipped 2-block model's compact checkpoint;
-# checkpoints/edge_d3n.pt for the pruned 3-block one), with that checkpoint's architecture
-# (depth, MLP width, head, search floor), trains 8 minutes of wall clock on CUDA in bf16 with big batches,
+# Resumes from $CKPT (default checkpoints/edge_d2n112sd10_s40.pt, the compact checkpoint of the shipped 112 px
+# model; checkpoints/edge_d2n.pt for the session-30 128 px one), with that checkpoint's architecture and crop
+# rule (every config field that differs from the "edge" preset: depth, MLP width, head, search size, factor and
+# floor, template attention), trains 8 minutes of wall clock on CUDA in bf16 with big batches,
 # writes $OUT/gpu_stage/last.pt and a compact copy $OUT/gpu_stage.pt to commit as the next $CKPT after
 # checking it on dev/.
 set -euo pipefail
 data="${1:-gpu_data}"
 out="${2:-${OUT:-runs}}"
 minutes="${MINUTES:-8}"
-ckpt="${CKPT:-checkpoints/edge_d2n.pt}"
+ckpt="${CKPT:-checkpoints/edge_d2n112sd10_s40.pt}"
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 python -c "import torch, cv2; assert torch.cuda.is_available(), 'no CUDA device'; print(torch.__version__, torch.cuda.get_device_name())"
 step=$(python -c "import torch; print(torch.load('$ckpt', map_location='cpu', weights_only=True)['step'])")
-# the checkpoint's architecture and crop rule go on (model properties, as in configs/edge_d3n.toml)
+# the checkpoint's architecture and crop rule go on: every field that differs from the preset, as TOML
+# (JSON strings and number lists are TOML too); session 45: the fixed list before missed the 112 px line's
+# search size, factor and template attention
 overrides=$(python -c "
-import torch
+import json, torch
+from matrack_rt.config import CONFIGS
 c = torch.load('$ckpt', map_location='cpu', weights_only=True)['config']
-keep = {k: c[k] for k in ('search_min_side', 'depth', 'mlp_ratio', 'head_channels') if k in c}
-print(', '.join(f'{k} = {v}' for k, v in keep.items()))")
+preset = CONFIGS['edge'].to_dict()
+keep = {k: v for k, v in c.items() if k != 'name' and v is not None and v != preset.get(k)}
+print(', '.join(f'{k} = {json.dumps(v)}' for k, v in keep.items()))")
 mkdir -p "$out"
 cat > "$out/gpu.toml" <<TOML
 name = "gpu_stage"

@@ -49,6 +49,16 @@ def micro_export(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def shipped_fp32():
+    """(None, graph-1 path) of the fp32 pair the package ships (``Tracker()`` loads its int8 variant;
+    the other engines load this one)."""
+    from matrack_rt import default_model_path
+    from matrack_rt.calibrate import fp32_graph_of
+
+    return None, fp32_graph_of(default_model_path())
+
+
+@pytest.fixture(scope="session")
 def micro_self_export(tmp_path_factory):
     """The same for the template_attention = "self" micro model (graph 2 caches the template stream)."""
     pytest.importorskip("torch")

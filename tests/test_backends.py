@@ -12,6 +12,7 @@ import pytest
 from matrack_rt import ModelFileError, ModelMismatchError, OnnxModel, Tracker
 from matrack_rt.backends import OpenCVDnnBackend, OpenVINOBackend, engine_label, engine_model, make_backend
 from matrack_rt.errors import ConfigError
+from matrack_rt.eval.metrics import overlap_ratio
 from matrack_rt.graph_io import GRAPH1_OUTPUTS, ntc_path_for
 from matrack_rt.session import encode_templates
 from matrack_rt.synth import SceneConfig, make_sequence
@@ -31,7 +32,7 @@ BACKENDS = [pytest.param(OpenCVDnnBackend, id="opencv"),
 
 
 @pytest.mark.parametrize("make", BACKENDS)
-@pytest.mark.parametrize("fixture", ["micro_export", "edge_export"])
+@pytest.mark.parametrize("fixture", ["micro_export", "edge_export", "micro_self_export", "shipped_fp32"])
 def test_graph_parity_with_onnxruntime(make, fixture, request):
     _, g1 = request.getfixturevalue(fixture)
     ref, other = OnnxModel(g1, intra_op_threads=1), make(g1)
@@ -52,18 +53,28 @@ def test_graph_parity_with_onnxruntime(make, fixture, request):
 
 
 @pytest.mark.parametrize("make", BACKENDS)
-def test_same_boxes_over_100_frames(make, edge_export):
-    _, g1 = edge_export
+@pytest.mark.parametrize("fixture, lost_threshold, atol_px", [
+    # random weights, never declared lost: every frame follows the argmax, so the boxes must agree tightly
+    ("edge_export", 0.0, 0.05),
+    # the shipped pair with its own settings: its sharp peaks move a box by up to ~0.4 px for a 1e-3
+    # change of the score map, fed back through 100 crops (measured, session 45); with the lost threshold
+    # at 0 it would follow a flat map's argmax after the target leaves, which no two engines pick alike
+    ("shipped_fp32", None, 1.0),
+])
+def test_same_boxes_over_100_frames(make, fixture, lost_threshold, atol_px, request):
+    _, g1 = request.getfixturevalue(fixture)
     seq = make_sequence(1_000_077, 101, SceneConfig(width=320, height=240, backgrounds="procedural"))
     runs = []
     for backend in (OnnxModel(g1, intra_op_threads=1), make(g1)):
-        t = Tracker(backend, lost_threshold=0.0)
+        t = Tracker(backend, lost_threshold=lost_threshold)
         t.init(seq.frames[0], seq.boxes[0])
         runs.append([t.track(f) for f in seq.frames[1:]])
     a = np.array([r.box for r in runs[0]])
     b = np.array([r.box for r in runs[1]])
-    np.testing.assert_allclose(a, b, atol=0.05)  # px, over 100 frames of feedback
-    assert [r.template_updated for r in runs[0]] == [r.template_updated for r in runs[1]]
+    np.testing.assert_allclose(a, b, atol=atol_px)  # px, over 100 frames of feedback
+    assert overlap_ratio(a, b).min() >= 0.95
+    for key in ("template_updated", "ok"):  # the same decisions on every frame
+        assert [getattr(r, key) for r in runs[0]] == [getattr(r, key) for r in runs[1]], key
 
 
 @pytest.mark.skipif(not openvino_available(), reason="openvino not installed")

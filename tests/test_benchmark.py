@@ -105,6 +105,86 @@ def test_fps_rows_time_each_turns_first_frame_apart(turns, first_ms, rest_ms):
         assert r["turn_rest_ms"] == pytest.approx(rest_ms) and r["fps_turn_rest"] == pytest.approx(1000 / rest_ms)
 
 
+@pytest.mark.parametrize("n, rounds, cost_a, cost_b", [(10, 5, 0.01, 0.02), (7, 3, 0.004, 0.001), (4, 4, 0.5, 0.5)])
+def test_fps_side_by_side_alternates_the_calls_and_times_each(monkeypatch, n, rounds, cost_a, cost_b):
+    fps = _fps_module()
+    clock, order = [0.0], []
+
+    class FakeTime:  # each call advances the clock by its own cost; a settle pause is not timed
+        perf_counter = staticmethod(lambda: clock[0])
+        sleep = staticmethod(lambda s: clock.__setitem__(0, clock[0] + 100.0))
+
+    monkeypatch.setattr(fps, "time", FakeTime)
+
+    def call(name, cost):
+        def run():
+            order.append(name)
+            clock[0] += cost
+        return run
+
+    out = fps.side_by_side({"a": call("a", cost_a), "b": call("b", cost_b)}, n, rounds, settle_s=0.1)
+    assert order.count("a") == order.count("b") == n
+    plan = fps.chunks(n, rounds)
+    seen = 0
+    for r in range(rounds):  # round r: the two calls in turn_order(2, r), each plan[r] times in a row
+        want = [["a", "b"][j] for j in fps.turn_order(2, r) for _ in range(plan[r])]
+        assert order[seen:seen + len(want)] == want
+        seen += len(want)
+    assert out["a"]["fps"] == pytest.approx(1 / cost_a) and out["b"]["fps"] == pytest.approx(1 / cost_b)
+    assert out["a"]["round_fps"] == pytest.approx([1 / cost_a] * rounds)
+    assert fps.round_ratio(out["a"], out["b"])["median"] == pytest.approx(cost_b / cost_a)
+
+
+@pytest.mark.parametrize("n, rounds", [(3, 5), (0, 1), (4, 0)])
+def test_fps_side_by_side_refuses_rounds_without_runs(n, rounds):
+    with pytest.raises(ValueError, match="at least one run per round"):
+        _fps_module().side_by_side({"a": lambda: None}, n, rounds)
+
+
+@pytest.mark.parametrize("pinned", [1, 2])
+def test_fps_rows_run_at_their_own_opencv_thread_count(pinned):
+    import cv2
+
+    fps = _fps_module()
+    seen = []
+    before = cv2.getNumThreads()
+
+    class Row(fps.ClipRow):  # records OpenCV's thread count at every frame it tracks
+        def init(self):
+            pass
+
+        def track_one(self, frame, record):
+            seen.append((self.opencv_threads, cv2.getNumThreads()))
+            return 0.001
+
+    pinned_row = type("Pinned", (Row,), {"opencv_threads": pinned})
+    try:
+        rows = [(Row(list(range(6)), (0, 0, 1, 1), 1), 6), (pinned_row(list(range(6)), (0, 0, 1, 1), 1), 6),
+                (Row(list(range(6)), (0, 0, 1, 1), 1), 6)]
+        fps.run_rounds(rows, 3, log=lambda *a, **k: None)
+    finally:
+        cv2.setNumThreads(before)
+    assert {want for want, _ in seen} == {pinned, fps.OPENCV_DEFAULT_THREADS}
+    assert all(want == got for want, got in seen)  # the pinned row's count never leaks into another row
+
+
+def test_fps_opencv_dnn_row_pins_its_engines_thread_count(micro_export):
+    import cv2
+
+    from matrack_rt.backends import OpenCVDnnBackend
+
+    fps = _fps_module()
+    _, g1 = micro_export
+    frames = [np.random.default_rng(i).integers(0, 256, (96, 96, 3), dtype=np.uint8) for i in range(4)]
+    before = cv2.getNumThreads()
+    try:
+        row = fps.TrackerRow(OpenCVDnnBackend(g1, threads=1), frames, (30, 30, 20, 20), 1)
+        other = fps.TrackerRow(fps.OnnxModel(g1, intra_op_threads=1), frames, (30, 30, 20, 20), 1)
+    finally:
+        cv2.setNumThreads(before)
+    assert row.opencv_threads == 1 and other.opencv_threads == fps.OPENCV_DEFAULT_THREADS
+
+
 @pytest.mark.parametrize("rows", [2, 5, 17])
 def test_fps_turn_order_is_a_permutation_that_changes(rows):
     fps = _fps_module()
@@ -208,11 +288,13 @@ def test_ntc_ablation_restarts_run_every_segment(micro_export, tmp_path):
         assert len(rep[arm]["per_sequence"]) == 2  # still one entry per sequence
 
 
-@pytest.mark.parametrize("checkpoint, weights, depth", [
-    (None, "random init", 4),  # the edge configuration as it is defined
-    ("checkpoints/edge_d2n.pt", "checkpoints/edge_d2n.pt", 2),  # what gpu.sh times: the shipped 2-block model
+@pytest.mark.parametrize("checkpoint, weights, depth, graph1_gflops", [
+    (None, "random init", 4, (0.7, 0.9)),  # the edge configuration as it is defined
+    # what gpu.sh times by default: the shipped 112 px model (self-attention templates), and the one before
+    ("checkpoints/edge_d2n112sd10_s40.pt", "checkpoints/edge_d2n112sd10_s40.pt", 2, (0.15, 0.25)),
+    ("checkpoints/edge_d2n.pt", "checkpoints/edge_d2n.pt", 2, (0.3, 0.6)),
 ])
-def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path, checkpoint, weights, depth):
+def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path, checkpoint, weights, depth, graph1_gflops):
     """The GPU script's logic, on the CPU (eager only: compiling takes minutes here)."""
     pytest.importorskip("torch")
     out = tmp_path / "gpu.json"
@@ -226,7 +308,7 @@ def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path, checkpoint, w
                                                                                   ("edge", "bf16", "eager")]
     assert all(row["fps"] > 0 and row["p50_ms"] <= row["p99_ms"] and row["graph2_p50_ms"] > 0 for row in rep["rows"])
     edge = rep["configs"]["edge"]
-    assert 0.3 < edge["graph1_gflops"] < 1.5 and 0 < edge["graph2_gflops"] < edge["graph1_gflops"]
+    assert graph1_gflops[0] < edge["graph1_gflops"] < graph1_gflops[1] and edge["graph2_gflops"] > 0
     assert edge["weights"].endswith(weights) and edge["depth"] == depth
 
 
@@ -774,3 +856,14 @@ def test_template_probe_refine_takes_a_second_look_at_each_ntc_check():
     np.testing.assert_array_equal(runs["tracked"][1], crop(frame, template_region(np.array(runs["tracked"][2]),
                                                                                    ScriptedBackend([]).metadata))[None])
     assert not np.array_equal(runs["refine"][1], runs["tracked"][1])  # cropped on the second look's box
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--configs", "base,huge"], "unknown configuration 'huge'"),
+    (["--configs", "edge", "--config-rounds", "0"], "--config-rounds and --config-frames must be at least 1"),
+    (["--configs", "edge", "--config-frames", "0"], "--config-rounds and --config-frames must be at least 1"),
+])
+def test_fps_benchmark_checks_the_configuration_table_arguments_first(args, message):
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), *args], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and message in r.stderr

@@ -737,18 +737,31 @@ def test_compact_with_fewer_blocks_keeps_a_prefix_and_fine_tunes(tmp_path, depth
     assert [r["step"] for r in read_log(tmp_path / "b")] == [5, 6]
 
 
-def test_the_gpu_training_script_writes_a_valid_config():
-    """models/gpu_train.sh has never run on a GPU here: its TOML must at least parse and validate."""
+@pytest.mark.parametrize("checkpoint", ["checkpoints/edge_d2n112sd10_s40.pt", "checkpoints/edge_d2n.pt"])
+def test_the_gpu_training_script_writes_a_valid_config(checkpoint):
+    """models/gpu_train.sh has never run on a GPU here: its TOML must at least parse and validate, and the
+    model it builds must be the checkpoint's architecture and crop rule (the shipped one and the one before)."""
     import re
+    import subprocess
+    import sys
     import tomllib
+
+    from matrack_rt.config import get_config
 
     root = Path(__file__).resolve().parents[2]
     script = (root / "models" / "gpu_train.sh").read_text()
+    assert 'ckpt="${CKPT:-checkpoints/edge_d2n112sd10_s40.pt}"' in script  # the shipped model's compact
+    ckpt = str(root / checkpoint)
+    snippet = re.search(r'overrides=\$\(python -c "\n(.*?)"\)\n', script, re.S).group(1).replace("$ckpt", ckpt)
+    overrides = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, check=True).stdout.strip()
     body = re.search(r'cat > "\$out/gpu.toml" <<TOML\n(.*?)\nTOML\n', script, re.S).group(1)
-    values = {"overrides": "depth = 2, mlp_ratio = 2.0", "out": "/tmp/x", "ckpt": "checkpoints/edge_d2n.pt",
+    values = {"overrides": overrides, "out": "/tmp/x", "ckpt": ckpt,
               "((step + 3000))": "43000", "minutes": "8", "data": "/tmp/gpu_data"}
     for key, value in values.items():
         body = body.replace("$" + key, value)
     assert "$" not in body, body
     cfg = TrainConfig.from_dict(tomllib.loads(body))
     assert cfg.device == "cuda" and cfg.presence_weight > 0 and cfg.jitter.wide_probability > 0
+    want = torch.load(ckpt, map_location="cpu", weights_only=True)["config"]
+    got = get_config(cfg.model).replace(**cfg.model_overrides).to_dict()
+    assert {k: v for k, v in got.items() if k != "name"} == {k: v for k, v in want.items() if k != "name"}
