@@ -322,8 +322,10 @@ def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
     return row.result()
 
 
-def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 20) -> float:
-    """fp32 MatMul throughput of onnxruntime on this machine (the compute ceiling per frame)."""
+def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 5, trials: int = 4) -> float:
+    """fp32 MatMul throughput of onnxruntime on this machine (the compute ceiling per frame): the best of
+    ``trials`` timings of ``reps`` products each. A peak is what the machine can do, so the best trial,
+    not the mean: one 20-product mean read 108 to 169 GFLOP/s within one session-45 run."""
     from onnx import TensorProto, helper, numpy_helper
 
     w = numpy_helper.from_array(np.random.default_rng(0).standard_normal((size, size)).astype(np.float32), "w")
@@ -337,10 +339,13 @@ def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 20) -> float:
     a = np.random.default_rng(1).standard_normal((size, size)).astype(np.float32)
     for _ in range(3):
         s.run(None, {"a": a})
-    t = time.perf_counter()
-    for _ in range(reps):
-        s.run(None, {"a": a})
-    return 2 * size ** 3 * reps / (time.perf_counter() - t) / 1e9
+    best = 0.0
+    for _ in range(trials):
+        t = time.perf_counter()
+        for _ in range(reps):
+            s.run(None, {"a": a})
+        best = max(best, 2 * size ** 3 * reps / (time.perf_counter() - t) / 1e9)
+    return best
 
 
 def side_by_side(calls: dict, n: int, rounds: int, settle_s: float = 0.0) -> dict[str, dict]:
@@ -376,7 +381,8 @@ def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 5, 
     from matrack_rt.model.export import export_graphs
 
     # The peak is measured before and after every configuration: on a shared host it drifts, and a
-    # fraction computed from one early reading would say more about the host than about the graph.
+    # fraction computed from one early reading would say more about the host than about the graph. The
+    # fraction is taken against the higher of the two (a conservative share; the mean until session 45).
     peaks = [matmul_peak_gflops(threads)]
     rows = []
     torch.set_num_threads(threads)
@@ -409,7 +415,7 @@ def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 5, 
             ort_fps, torch_fps = timed["ort"]["fps"], timed["torch"]["fps"]
             gflops = flops / 1e9
             peaks.append(matmul_peak_gflops(threads))
-            peak = float(np.mean(peaks[-2:]))  # the readings just before and just after this row
+            peak = float(max(peaks[-2:]))  # the higher of the readings just before and just after this row
             rows.append({"config": name, "params_m": count_parameters(model) / 1e6, "gflops": gflops,
                          "tokens": model.config.layout.total, "frames": n, "ort_fps": ort_fps, "torch_fps": torch_fps,
                          "ort_round_fps": timed["ort"]["round_fps"], "torch_round_fps": timed["torch"]["round_fps"],

@@ -867,3 +867,16 @@ def test_fps_benchmark_checks_the_configuration_table_arguments_first(args, mess
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), *args], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr
+
+
+@pytest.mark.parametrize("durations, best", [([1.0, 0.5, 1.5], 0.5), ([2.0], 2.0), ([0.4, 0.4], 0.4)])
+def test_fps_matmul_peak_is_the_best_trial(monkeypatch, durations, best):
+    fps = _fps_module()
+    stamps = iter([t for d in durations for t in (0.0, d)])  # each trial: start, end
+
+    class FakeTime:
+        perf_counter = staticmethod(lambda: next(stamps))
+
+    monkeypatch.setattr(fps, "time", FakeTime)
+    got = fps.matmul_peak_gflops(1, size=32, reps=2, trials=len(durations))
+    assert got == pytest.approx(2 * 32 ** 3 * 2 / best / 1e9)
