@@ -373,7 +373,7 @@ def side_by_side(calls: dict, n: int, rounds: int, settle_s: float = 0.0) -> dic
     return {k: {"fps": n / spent[k], "round_fps": per_round[k]} for k in names}
 
 
-def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 5, settle_s: float = 0.2) -> list[dict]:
+def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 10, settle_s: float = 0.2) -> list[dict]:
     import torch
 
     from matrack_rt.model import build_model, count_parameters
@@ -410,7 +410,7 @@ def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 5, 
                     call()
             # The two engines take turns (session 44's 0.8 vs 1.0 FPS for base came from 5 onnxruntime
             # frames, then 3 torch frames, timed apart on a drifting host; interleaved, the same graphs
-            # read onnxruntime 1.13x torch)
+            # read onnxruntime 1.07-1.13x torch in four session-45 runs)
             timed = side_by_side(engines, n, rounds, settle_s)
             ort_fps, torch_fps = timed["ort"]["fps"], timed["torch"]["fps"]
             gflops = flops / 1e9

@@ -880,3 +880,15 @@ def test_fps_matmul_peak_is_the_best_trial(monkeypatch, durations, best):
     monkeypatch.setattr(fps, "time", FakeTime)
     got = fps.matmul_peak_gflops(1, size=32, reps=2, trials=len(durations))
     assert got == pytest.approx(2 * 32 ** 3 * 2 / best / 1e9)
+
+
+def test_fps_configuration_rows_time_both_engines_in_turns():
+    pytest.importorskip("torch")
+    fps = _fps_module()
+    (row,) = fps.bench_configs(["edge"], threads=1, frames=3, rounds=3, settle_s=0.0)
+    assert row["config"] == "edge" and row["frames"] == 3 and row["tokens"] == 163
+    assert len(row["ort_round_fps"]) == len(row["torch_round_fps"]) == 3
+    ratio = row["ort_vs_torch_by_round"]
+    assert ratio["rounds"] == 3 and ratio["min"] <= ratio["median"] <= ratio["max"]
+    assert row["matmul_peak_gflops"] == max(row["matmul_peak_readings"]) > 0
+    assert row["ort_fraction_of_peak"] == pytest.approx(row["gflops"] * row["ort_fps"] / row["matmul_peak_gflops"])
