@@ -47,9 +47,9 @@ shipped=${SHIPPED:-MATrack-edge-d3b-int8}
 seeds=${DARK_SEEDS:-0 1 2} synth=${SYNTH_EVAL:-data/synth_night_eval}
 dark() { [ "$1" = 0 ] && echo data/dev_night || echo data/dev_night_s$1; }
 heldout=${HELDOUT:-} recipes=${RECIPES:-int8 int8gates}
-window=()  # the runtime settings every exported file stores
-[ -z "${WINDOW_POWER:-}" ] || window=(--window-power "$WINDOW_POWER")
-[ -z "${MOTION_LEAD:-}" ] || window+=(--motion-lead "$MOTION_LEAD")
+settings=()  # the runtime settings every exported file stores
+[ -z "${WINDOW_POWER:-}" ] || settings=(--window-power "$WINDOW_POWER")
+[ -z "${MOTION_LEAD:-}" ] || settings+=(--motion-lead "$MOTION_LEAD")
 declare -A recipe_dir=([int8]=. [int8gates]=gates [int8pc]=pc) recipe_flags=([int8]="" [int8gates]=--fp32-gates [int8pc]=--per-channel)
 for r in $recipes; do
   [ -n "${recipe_dir[$r]:-}" ] || { echo "candidate.sh: unknown recipe '$r' in RECIPES (expected some of ${!recipe_dir[*]})" >&2; exit 2; }
@@ -110,7 +110,7 @@ out=runs/cand_$name
 [ -f "$ck" ] || { echo "candidate.sh: no checkpoint $ck" >&2; exit 2; }
 [ -d "$RES/dev/otb/$shipped" ] || { echo "candidate.sh: run 'candidate.sh baselines $RES' first" >&2; exit 2; }
 mkdir -p $out/sweep
-python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_edge "${window[@]}"
+python export/export_onnx.py --checkpoint "$ck" --out $out/sweep --name matrack_edge "${settings[@]}"
 # the lost threshold: dev/ one pass proposes one (the choice up to session 13), then the four validation sets
 # choose, guarded by dev/ r5 within 1 of the proposal (session 14: the synthetic validation sets preferred
 # a lower threshold than dev/ one pass by 3-5 points, the darkened one a higher)
@@ -136,7 +136,7 @@ sweep_validation ls --lost-thresholds $thr --lost-searches $searches
 search=$(python benchmarks/choose_lost_search.py $(sets ls) "${inc_search[@]}" --table $out/lost_search.txt)  # its table on stderr: the log
 echo "lost threshold $thr, lost search $search"
 python export/export_onnx.py --checkpoint "$ck" --out $out --name matrack_edge --lost-threshold $thr \
-  --update-band 0.3,0.8 --lost-search ${search//:/,} "${window[@]}"
+  --update-band 0.3,0.8 --lost-search ${search//:/,} "${settings[@]}"
 # each recipe in its own folder beside a copy of the fp32 pair (quantize.py writes next to its input)
 files=(MATrack-$name) paths=($out/matrack_edge.onnx)
 for r in $recipes; do

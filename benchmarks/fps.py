@@ -193,7 +193,9 @@ class TrackerRow(ClipRow):
     def __init__(self, backend, frames, box, warmup: int, **options) -> None:
         self.backend, self.timed = backend, TimedBackend(backend)
         if getattr(backend, "name", "") == "opencv" and getattr(backend, "threads", None):
-            self.opencv_threads = backend.threads  # the count the OpenCV DNN engine was built for
+            # the count the OpenCV DNN engine was built for, per turn: setting it around every graph run
+            # inside the backend instead would restart OpenCV's pool twice a frame (~50 us a switch here)
+            self.opencv_threads = backend.threads
         self.tracker = Tracker(self.timed, **options)
         self.g1: list[float] = []
         self.ntc: list[float] = []

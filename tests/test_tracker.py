@@ -117,6 +117,15 @@ def test_result_box_follows_the_peak_and_is_float(rng):
     assert all(type(v) is int for v in box)
 
 
+def first_box(backend, box, rng, stored: dict, **tracker_args) -> np.ndarray:
+    """The box of the first tracked frame (the init frame again) with ``stored`` replacing metadata fields."""
+    backend.metadata = dataclasses.replace(backend.metadata, **stored)
+    t = Tracker(backend, **tracker_args)
+    f = frame(rng)
+    t.init(f, box)
+    return t.track(f).box
+
+
 @pytest.mark.parametrize("stored, given, expect_edge", [
     (1.0, None, False),  # OSTrack's window (4 cells): the edge peak weighs 0.9 * 0.31 = 0.28, the centre's 0.5 * 0.82
     (0.0, None, True),   # the model's metadata says no window: the stronger edge peak wins
@@ -131,29 +140,21 @@ def test_window_power_decides_between_an_edge_and_a_centre_peak(stored, given, e
             out["size_map"][0, :, 2, 2] = (0.2, 0.2)
             return out
 
-    backend = TwoPeaks([(0.9, (2, 0), (0.2, 0.2), 0.9)])
-    backend.metadata = dataclasses.replace(backend.metadata, window_power=stored)
-    t = Tracker(backend, window_power=given)
-    f = frame(rng)
-    t.init(f, (60, 40, 20, 20))
-    r = t.track(f)
-    cx = r.box[0] + r.box[2] / 2  # region 80 px from x = 30: cell 0 -> 30 + 0.5 / 4 * 80, cell 2 -> 30 + 2.5 / 4 * 80
+    box = first_box(TwoPeaks([(0.9, (2, 0), (0.2, 0.2), 0.9)]), (60, 40, 20, 20), rng, {"window_power": stored},
+                    window_power=given)
+    cx = box[0] + box[2] / 2  # region 80 px from x = 30: cell 0 -> 30 + 0.5 / 4 * 80, cell 2 -> 30 + 2.5 / 4 * 80
     assert cx == pytest.approx(40.0 if expect_edge else 80.0)
 
 
 @pytest.mark.parametrize("min_side, side", [(0, 20.0), (64, 64.0), (10, 20.0)])
 def test_search_region_floor_from_the_metadata_decodes_in_the_wider_region(min_side, side, rng):
     # a 5 x 5 target: the region is ceil(5 * 4) = 20 px, or the metadata's floor when larger
-    backend = ScriptedBackend([(0.9, (1, 3), (0.25, 0.125), 0.9)])
-    backend.metadata = dataclasses.replace(backend.metadata, search_min_side=min_side)
-    t = Tracker(backend, hanning=False)
-    f = frame(rng)
-    t.init(f, (60, 40, 5, 5))
-    r = t.track(f)
+    box = first_box(ScriptedBackend([(0.9, (1, 3), (0.25, 0.125), 0.9)]), (60, 40, 5, 5), rng,
+                    {"search_min_side": min_side}, hanning=False)
     cx = 62.5 - side / 2 + (3 + 0.5) / 4 * side
     cy = 42.5 - side / 2 + (1 + 0.5) / 4 * side
     w, h = 0.25 * side, 0.125 * side
-    np.testing.assert_allclose(r.box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
+    np.testing.assert_allclose(box, (cx - w / 2, cy - h / 2, w, h), atol=1e-9)
 
 
 @pytest.mark.parametrize("min_side, side", [(0, 10), (16, 16), (8, 10)])

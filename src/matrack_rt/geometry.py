@@ -80,8 +80,7 @@ def coasted_box(box, velocity: np.ndarray, lost_frames: int, coast: int) -> np.n
     b = np.asarray(box, np.float64)
     if lost_frames <= 0 or coast <= 0:
         return b
-    shift = np.asarray(velocity, np.float64) * min(lost_frames + 1, coast)
-    return np.array([b[0] + shift[0], b[1] + shift[1], b[2], b[3]])
+    return led_box(b, velocity, min(lost_frames + 1, coast))
 
 
 def led_box(box, velocity: np.ndarray, lead: float) -> np.ndarray:
