@@ -9,12 +9,12 @@ Tracks both sets with ``matrack-rt eval``'s runner (the model's own settings) on
 each engine, the same frames for all, and writes ``<fp32 name>.engines.json`` beside the
 fp32 graph: per engine and set the AUC, the reference AUC and their difference (``drift``), with the
 model id and this command. ``matrack-rt calibrate --engines`` lets an engine compete only when each
-drift is within ``matrack_rt.calibrate.DRIFT_BOUND`` (1 AUC point: issue 10's bound for a shipped
+drift is within ``matrack_rt.calibration.DRIFT_BOUND`` (1 AUC point: issue 10's bound for a shipped
 variant). The file is written whole at the end (a failed run leaves the old one as it was).
 
 ``--restarts K`` reads each set as the mean over K runs per sequence from later start frames (``matrack-rt
 eval --restarts``). One pass is chaotic: OpenVINO f32, equal to onnxruntime to 1e-6 per call, drifted
-+1.37 and -0.85 AUC on dev/ in one pass (session 11), as much as bf16 did, so a one-pass check cannot tell
++1.37 and -0.85 AUC on dev/ in one pass for one model, as much as bf16 did, so a one-pass check cannot tell
 an exact engine from an inexact one; the restart mean is the steadier read of the same frames.
 """
 
@@ -27,8 +27,9 @@ import sys
 import time
 from pathlib import Path
 
-from matrack_rt.backends import ENGINES
-from matrack_rt.calibrate import CHECK_SETS, DRIFT_BOUND, engine_checks_path, fp32_graph_of
+from matrack_rt.loader import ENGINES
+from matrack_rt.calibration import CHECK_SETS, DRIFT_BOUND, engine_checks_path
+from matrack_rt.graph_io import fp32_graph_of
 from matrack_rt.eval.runner import report, run_dataset
 from matrack_rt.eval.trackers import TrackerSpec
 from matrack_rt.session import read_metadata

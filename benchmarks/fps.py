@@ -42,7 +42,8 @@ import onnxruntime as ort
 from matrack_rt import ModelFileError, OnnxModel, Tracker, default_model_path
 from matrack_rt.config import CONFIGS
 from matrack_rt.geometry import crop, crop_info, decode_peak
-from matrack_rt.graph_io import ntc_path_for
+from matrack_rt.graph_io import find_ntc_path
+from matrack_rt.loader import onnx_model
 from matrack_rt.session import CPU_DISABLED_OPTIMIZERS, cpuinfo_field
 
 # what OpenCV uses in this process before any engine pins it (OpenCVDnnBackend(threads=) sets it process-wide)
@@ -52,7 +53,7 @@ VARIANT_SUFFIX = {"fp32": "", "int8": ".int8", "int8h": ".int8h", "int8s": ".int
 
 
 # the CPU features int8 and bf16 speed (and int8 numerics) depend on: without VNNI/AMX dynamic int8 gained only
-# 1.03-1.08x over fp32 on an AVX2 EPYC (session 19), where the AMX Xeon ran it at NanoTrack's speed
+# 1.03-1.08x over fp32 on an AVX2 EPYC, where the AMX Xeon ran it at NanoTrack's speed
 ISA_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_int8", "amx_bf16")
 
 
@@ -132,9 +133,9 @@ class ClipRow:
 
     OpenCV's thread pool is process-wide and every row uses it (the crop; NanoTrack runs on cv2.dnn), so
     each row sets its own count before its frames: ``opencv_threads``, OpenCV's own default unless the
-    row's engine is OpenCV DNN pinned to a count. Before session 45 the OpenCV DNN row's
-    ``cv2.setNumThreads(1)`` held for the whole run: NanoTrack and every crop ran on one OpenCV thread
-    whenever ``--backends opencv`` was given (NanoTrack 180 FPS beside it, 208 without, sessions 44-45)."""
+    row's engine is OpenCV DNN pinned to a count. Without that, the OpenCV DNN row's
+    ``cv2.setNumThreads(1)`` would hold for the whole run: NanoTrack and every crop on one OpenCV thread
+    whenever ``--backends opencv`` is given (measured: NanoTrack 180 FPS beside it, 208 without)."""
 
     opencv_threads = OPENCV_DEFAULT_THREADS
 
@@ -282,9 +283,9 @@ def chunks(n: int, rounds: int) -> list[int]:
 
 def turn_order(n_rows: int, round_index: int) -> list[int]:
     """The rows' order in one round: a fresh (seeded) permutation each round, so that a row does not
-    keep following the same neighbour. Rotating a fixed order did keep it (session 9): a row that runs
+    keep following the same neighbour. Rotating a fixed order did keep it: a row that runs
     right after a multi-thread row shares the cores with that row's idle pool threads while they still
-    spin, and read 0.77x an identical row (fps_cpu_session9_row_order.json; with --spin off they agree)."""
+    spin, and read 0.77x an identical row (with --spin off they agree)."""
     return [int(j) for j in np.random.default_rng(round_index).permutation(n_rows)]
 
 
@@ -327,7 +328,7 @@ def bench_tracker(backend, frames, box, n: int, warmup: int, **options) -> dict:
 def matmul_peak_gflops(threads: int, size: int = 1024, reps: int = 5, trials: int = 4) -> float:
     """fp32 MatMul throughput of onnxruntime on this machine (the compute ceiling per frame): the best of
     ``trials`` timings of ``reps`` products each. A peak is what the machine can do, so the best trial,
-    not the mean: one 20-product mean read 108 to 169 GFLOP/s within one session-45 run."""
+    not the mean: one 20-product mean read 108 to 169 GFLOP/s within one run."""
     from onnx import TensorProto, helper, numpy_helper
 
     w = numpy_helper.from_array(np.random.default_rng(0).standard_normal((size, size)).astype(np.float32), "w")
@@ -384,7 +385,7 @@ def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 10,
 
     # The peak is measured before and after every configuration: on a shared host it drifts, and a
     # fraction computed from one early reading would say more about the host than about the graph. The
-    # fraction is taken against the higher of the two (a conservative share; the mean until session 45).
+    # fraction is taken against the higher of the two (a conservative share).
     peaks = [matmul_peak_gflops(threads)]
     rows = []
     torch.set_num_threads(threads)
@@ -410,9 +411,9 @@ def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 10,
             for call in engines.values():  # warm-up, untimed
                 for _ in range(2):
                     call()
-            # The two engines take turns (session 44's 0.8 vs 1.0 FPS for base came from 5 onnxruntime
-            # frames, then 3 torch frames, timed apart on a drifting host; interleaved, the same graphs
-            # read onnxruntime 1.07-1.13x torch in four session-45 runs)
+            # The two engines take turns: timed one after the other (5 onnxruntime frames, then 3 torch
+            # frames) on a drifting host, base read 0.8 vs 1.0 FPS; interleaved, the same graphs read
+            # onnxruntime 1.07-1.13x torch in four runs
             timed = side_by_side(engines, n, rounds, settle_s)
             ort_fps, torch_fps = timed["ort"]["fps"], timed["torch"]["fps"]
             gflops = flops / 1e9
@@ -630,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
         found = {}
         for v in args.variants.split(","):
             p = m.with_name(m.name[: -len(".onnx")] + VARIANT_SUFFIX[v] + ".onnx")
-            if p.is_file() and Path(ntc_path_for(str(p))).is_file():
+            if p.is_file() and find_ntc_path(p).is_file():
                 found[label + v] = p
         return found
 
@@ -650,8 +651,9 @@ def main(argv: list[str] | None = None) -> int:
         for prov in providers:
             for th, spin in ((t, sp) for t in threads for sp in spins):
                 try:
-                    om = OnnxModel(path, providers=[prov] + (["CPUExecutionProvider"] if prov != "CPUExecutionProvider" else []),
-                                   intra_op_threads=th, spin=spin)
+                    # through the loader: the default row gets this machine's calibration, as Tracker() does
+                    om = onnx_model(path, providers=[prov] + (["CPUExecutionProvider"] if prov != "CPUExecutionProvider" else []),
+                                    intra_op_threads=th, spin=spin)
                 except Exception as exc:  # a provider that cannot load this variant is reported, not fatal
                     report["results"].append({"variant": v, "provider": prov, "threads": th, "error": str(exc)})
                     continue
@@ -660,7 +662,7 @@ def main(argv: list[str] | None = None) -> int:
                               "resolved_threads": om.intra_op_threads, "spin": spin, "precision": om.metadata.precision},
                              TrackerRow(om, frames, box, args.warmup), args.frames))
     for kind in [b for b in args.backends.split(",") if b]:
-        from matrack_rt.backends import make_backend
+        from matrack_rt.loader import make_backend
 
         opts = {"precision": "bf16"} if kind == "openvino-bf16" else {}
         try:
@@ -676,13 +678,14 @@ def main(argv: list[str] | None = None) -> int:
     # that engine is what a user gets, so it is the default row
     calibrated_row = None
     if None in threads:
-        from matrack_rt.backends import engine_label, engine_model
-        from matrack_rt.calibrate import calibrated_engine
+        from matrack_rt.backends import engine_label
+        from matrack_rt.calibration import calibrated_engine
+        from matrack_rt.loader import ENGINES, load_model
 
         default_file = args.model or default_model_path()
-        choice = calibrated_engine(default_file, OnnxModel(default_file).metadata.model_id)
+        choice = calibrated_engine(default_file, OnnxModel(default_file).metadata.model_id, ENGINES)
         if choice:
-            be = engine_model(None, default_file)
+            be = load_model(None, default_file)
             calibrated_row = {"variant": "calib", "model": choice[2].name, "provider": choice[0], "threads": "default",
                               "resolved_threads": choice[1], "spin": True, "precision": getattr(be, "precision", "?"),
                               "engine": engine_label(be)}

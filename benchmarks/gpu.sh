@@ -2,16 +2,16 @@
 # GPU benchmark for a machine with an NVIDIA GPU, from the repository root:
 #   bash benchmarks/gpu.sh [OUT_DIR]          (about 6-8 minutes on one H100-class GPU)
 # 1. the torch reference model (what such a machine always has: torch + CUDA): edge with the shipped
-#    weights ($CKPT, default checkpoints/edge_d2n112sd10_s40.pt: the compact of the stage the shipped graphs came
-#    from) and base, fp32 / bf16 / fp16, eager and torch.compile, batch 1 -> gpu_torch.json
+#    weights ($CKPT, default checkpoints/matrack_edge.pt: the checkpoint the shipped graphs are exported from)
+#    and base, fp32 / bf16 / fp16, eager and torch.compile, batch 1 -> gpu_torch.json
 # 2. when onnxruntime-gpu is installed too: the two graphs on its CUDA (and TensorRT) providers.
-# Not yet run: no GPU was lent to the sessions so far (see the README's Performance section).
+# Tested on the CPU (benchmarks/gpu_torch.py --device cpu); not yet run on a GPU.
 set -euo pipefail
-out="${1:-benchmarks/results/gpu}"
+out="${1:-results/gpu}"
 mkdir -p "$out" "$out/models"
 export PYTHONPATH="$PWD/src${PYTHONPATH:+:$PYTHONPATH}"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$out/gpu.csv" || true
-python benchmarks/gpu_torch.py --configs edge,base --checkpoint "${CKPT:-checkpoints/edge_d2n112sd10_s40.pt}" --frames 200 \
+python benchmarks/gpu_torch.py --configs edge,base --checkpoint "${CKPT:-checkpoints/matrack_edge.pt}" --frames 200 \
   --json "$out/gpu_torch.json"
 python - <<'PY' || { echo "onnxruntime has no CUDAExecutionProvider here (pip install onnxruntime-gpu): torch rows only"; exit 0; }
 import onnxruntime as ort, sys

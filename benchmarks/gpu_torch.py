@@ -94,7 +94,7 @@ def bench(model, device: torch.device, dtype: str, mode: str, frames: int, warmu
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--configs", default="edge,base")
-    ap.add_argument("--checkpoint", help="weights for the edge rows (e.g. checkpoints/edge_d2n112sd10_s40.pt, the shipped model's)")
+    ap.add_argument("--checkpoint", help="weights for the edge rows (e.g. checkpoints/matrack_edge.pt, the shipped model's)")
     ap.add_argument("--dtypes", default="fp32,bf16,fp16")
     ap.add_argument("--modes", default="eager,compile")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from matrack_rt import OnnxModel, Tracker, default_model_path
+from matrack_rt.loader import onnx_model
 from matrack_rt.synth import EVAL_SEED_BASE, SceneConfig, make_sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = SceneConfig(width=480, height=360, backgrounds="procedural")
     seq = make_sequence(EVAL_SEED_BASE + 7, 200, cfg)
-    model = OnnxModel(args.model, providers=["CPUExecutionProvider"], intra_op_threads=args.intra_op_threads)
+    model = onnx_model(args.model, providers=["CPUExecutionProvider"], intra_op_threads=args.intra_op_threads)
     res = {"model": Path(args.model).name, "machine": machine(),
            "intra_op_threads": args.intra_op_threads, "rss_start_mb": round(rss_mb(), 2)}
     res["single"] = soak_one(model, seq.frames, seq.boxes, args.frames, args.reinit_every, args.window)

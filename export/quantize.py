@@ -4,13 +4,13 @@
     python export/quantize.py MODEL.onnx [--int8-dynamic [--static-convs head] [--fp32-gates]] [--int8-hybrid] [--int8-static] [--fp16]
                               [--calib-frames N] [--calib-dataset otb --calib-root DIR] [--static-ops MatMul,Conv]
 
-Writes beside MODEL.onnx, each with its NTC partner (``<variant>.ntc.onnx``) and the same model id:
+Writes beside MODEL.onnx, each with the same model id and sharing MODEL.ntc.onnx (graph 2 stays fp32):
 - ``<stem>.int8.onnx``: dynamic int8 MatMuls, QInt8 weights, after ``quant_pre_process`` (QUInt8
   measured slower here); with ``--static-convs head`` the head's convolutions also run static int8
   (QLinearConv, calibrated as for ``.int8s``; a dynamic ConvInteger head measured slower); with
   ``--fp32-gates`` the AKTG's small MatMuls (its local, gate and classifier MLPs, 18 of graph 1's 33
   weight MatMuls with 64-wide inputs) stay fp32 and only the block and MHB projections go int8
-  (session 11's shipped recipe; since session 12 the shipped file quantizes every MatMul);
+  (the shipped file quantizes every MatMul);
 - ``<stem>.int8h.onnx``: hybrid int8: the MatMuls dynamic as in ``.int8``, and the stem's
   convolutions (``/patch_embed/``) static int8 (QLinearConv: uint8 activations, per-channel int8
   weights), their activation ranges calibrated as for ``.int8s``; the head's convolutions stay fp32;
@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -49,14 +48,14 @@ def _meta(path: Path) -> dict[str, str]:
     return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
 
 
-def _finish(src_meta: dict[str, str], out: Path, src_ntc: Path, precision: str) -> Path:
+def _finish(src_meta: dict[str, str], out: Path, precision: str) -> Path:
+    """The variant keeps the fp32 graph's metadata (its model id too) and shares its NTC file: the loaders
+    find ``X.ntc.onnx`` for ``X.int8.onnx`` (``matrack_rt.graph_io.find_ntc_path``), so no copy is written."""
     proto = onnx.load(str(out))
     del proto.metadata_props[:]
     for k, v in {**src_meta, "matrack_rt.precision": precision}.items():
         proto.metadata_props.add(key=k, value=v)
     onnx.save(proto, str(out))
-    ntc = out.with_name(out.name[: -len(".onnx")] + ".ntc.onnx")
-    shutil.copyfile(src_ntc, ntc)
     return out
 
 
@@ -241,9 +240,9 @@ def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str
     real crops (``calibration_crops``). Why the head: once the MatMuls are int8, its first 3x3 conv
     (192 -> 288 channels) is graph 1's largest node, and QLinearConv runs it in integer arithmetic
     where a dynamic scheme cannot (ConvInteger re-quantizes every activation; measured slower).
-    Measured in session 7: graph 1 12-14% faster, but 2.5 AUC points below fp32 on dev/, so the
+    Measured on an earlier model: graph 1 12-14% faster, but 2.5 AUC points below fp32 on dev/, so the
     shipped ``.int8`` is the plain dynamic recipe. ``fp32_gates``: the AKTG's MatMuls stay fp32
-    (session 11, the shipped narrow model: AUC drift from fp32 -0.0 on dev/ and -0.8 on the synthetic
+    (measured on an earlier 3-block model: AUC drift from fp32 -0.0 on dev/ and -0.8 on the synthetic
     set against +0.2 and -1.3 with every MatMul in int8, end-to-end speed equal within noise)."""
     out = model.with_name(model.stem + ".int8.onnx")
     _int8_matmuls(model, out, per_channel, static_convs, calib_frames, dataset, root, fp32_gates)
@@ -252,15 +251,15 @@ def int8_dynamic(model: Path, per_channel: bool = False, static_convs: tuple[str
         precision += "+static-" + "-".join(static_convs)
     if fp32_gates:
         precision += "+fp32-gates"
-    return _finish(_meta(model), out, _ntc(model), precision)
+    return _finish(_meta(model), out, precision)
 
 
 def int8_hybrid(model: Path, calib_frames: int, dataset: str | None = None, root: str | None = None) -> Path:
     """``.int8h``: the MatMuls dynamic as in ``.int8``, and the stem's convolutions static int8.
-    Measured in session 5: no faster end to end and 1-7 AUC points below fp32; kept to compare."""
+    Measured on an earlier model: no faster end to end and 1-7 AUC points below fp32; kept to compare."""
     out = model.with_name(model.stem + ".int8h.onnx")
     _int8_matmuls(model, out, False, ("stem",), calib_frames, dataset, root)
-    return _finish(_meta(model), out, _ntc(model), "int8-hybrid")
+    return _finish(_meta(model), out, "int8-hybrid")
 
 
 def int8_static(model: Path, calib_frames: int, ops: tuple[str, ...] = ("MatMul", "Conv"),
@@ -275,7 +274,7 @@ def int8_static(model: Path, calib_frames: int, ops: tuple[str, ...] = ("MatMul"
         quant_pre_process(str(model), str(pre))
         quantize_static(str(pre), str(out), reader, quant_format=QuantFormat.QDQ, op_types_to_quantize=list(ops),
                         activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, per_channel=True)
-    return _finish(_meta(model), out, _ntc(model), "int8-static-qdq")
+    return _finish(_meta(model), out, "int8-static-qdq")
 
 
 def fp16(model: Path) -> Path:
@@ -284,13 +283,7 @@ def fp16(model: Path) -> Path:
     out = model.with_name(model.stem + ".fp16.onnx")
     proto = convert_float_to_float16(onnx.load(str(model)), keep_io_types=True)
     onnx.save(proto, str(out))
-    return _finish(_meta(model), out, _ntc(model), "fp16")
-
-
-def _ntc(model: Path) -> Path:
-    from matrack_rt.graph_io import ntc_path_for
-
-    return Path(ntc_path_for(str(model)))
+    return _finish(_meta(model), out, "fp16")
 
 
 def main(argv: list[str] | None = None) -> int:

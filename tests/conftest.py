@@ -53,7 +53,7 @@ def shipped_fp32():
     """(None, graph-1 path) of the fp32 pair the package ships (``Tracker()`` loads its int8 variant;
     the other engines load this one)."""
     from matrack_rt import default_model_path
-    from matrack_rt.calibrate import fp32_graph_of
+    from matrack_rt.graph_io import fp32_graph_of
 
     return None, fp32_graph_of(default_model_path())
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from matrack_rt import ModelFileError, ModelMismatchError, OnnxModel, Tracker
-from matrack_rt.backends import OpenCVDnnBackend, OpenVINOBackend, engine_label, engine_model, make_backend
+from matrack_rt.backends import OpenCVDnnBackend, OpenVINOBackend, engine_label
+from matrack_rt.loader import load_model, make_backend
 from matrack_rt.errors import ConfigError
 from matrack_rt.eval.metrics import overlap_ratio
 from matrack_rt.graph_io import GRAPH1_OUTPUTS, ntc_path_for
@@ -57,7 +58,7 @@ def test_graph_parity_with_onnxruntime(make, fixture, request):
     # random weights, never declared lost: every frame follows the argmax, so the boxes must agree tightly
     ("edge_export", 0.0, 0.05),
     # the shipped pair with its own settings: its sharp peaks move a box by up to ~0.4 px for a 1e-3
-    # change of the score map, fed back through 100 crops (measured, session 45); with the lost threshold
+    # change of the score map, fed back through 100 crops (measured); with the lost threshold
     # at 0 it would follow a flat map's argmax after the target leaves, which no two engines pick alike
     ("shipped_fp32", None, 1.0),
 ])
@@ -112,25 +113,25 @@ def _openvino_runs_bf16() -> bool:
                  marks=pytest.mark.skipif(not openvino_available(), reason="openvino not installed")),
 ])
 def test_engine_model_builds_the_named_engine(engine, cls, precision, micro_export):
-    from matrack_rt.backends import engine_model
+    from matrack_rt.loader import load_model
 
     _, g1 = micro_export
     if precision == "bf16" and not _openvino_runs_bf16():
         # OpenVINO would compile f32 for the bf16 hint here (no AMX / AVX512-BF16): refused, not mislabelled
         with pytest.raises(ConfigError, match="as f32, not bf16, on this CPU.*use openvino-f32"):
-            engine_model(engine, g1, threads=1)
+            load_model(engine, g1, threads=1)
         return
-    model = engine_model(engine, g1, threads=1)
+    model = load_model(engine, g1, threads=1)
     assert isinstance(model, cls)
     assert getattr(model, "precision", None) == precision
     assert Tracker(model).model is model
 
 
 def test_engine_model_refuses_an_unknown_engine(micro_export):
-    from matrack_rt.backends import ENGINES, engine_model
+    from matrack_rt.loader import ENGINES, load_model
 
     with pytest.raises(ConfigError, match="unknown engine 'openvino'") as exc:
-        engine_model("openvino", micro_export[1])  # the precision must be named
+        load_model("openvino", micro_export[1])  # the precision must be named
     assert all(e in str(exc.value) for e in ENGINES)
 
 
@@ -179,7 +180,7 @@ OK_CHECK = {"dev": {"drift": -0.9}, "synthetic": {"drift": 1.0}}
     ({"dev": {"drift": 0.2}, "synthetic": {"drift": -1.5}}, r"drifts -1.50 AUC points on synthetic"),
 ])
 def test_engine_check_failure(check, reason):
-    from matrack_rt.calibrate import engine_check_failure
+    from matrack_rt.calibration import engine_check_failure
 
     got = engine_check_failure("openvino-bf16", check)
     if reason is None:
@@ -193,7 +194,8 @@ def test_engine_check_failure(check, reason):
     ("m.fp16.onnx", "m.onnx"), ("m.int8.x.onnx", "m.int8.x.onnx"),
 ])
 def test_fp32_graph_of_and_checks_path(name, fp32, tmp_path):
-    from matrack_rt.calibrate import engine_checks_path, fp32_graph_of
+    from matrack_rt.calibration import engine_checks_path
+    from matrack_rt.graph_io import fp32_graph_of
 
     assert fp32_graph_of(tmp_path / name) == tmp_path / fp32
     assert engine_checks_path(tmp_path / name) == tmp_path / (fp32[: -len(".onnx")] + ".engines.json")
@@ -208,7 +210,7 @@ def _pair_copy(micro_export, tmp_path, name="m.onnx"):
 
 
 def test_engine_checks_are_read_only_for_their_model(micro_export, tmp_path):
-    from matrack_rt.calibrate import engine_checks_path, read_engine_checks
+    from matrack_rt.calibration import engine_checks_path, read_engine_checks
 
     model, model_id = _pair_copy(micro_export, tmp_path)
     path = engine_checks_path(model)
@@ -221,7 +223,8 @@ def test_engine_checks_are_read_only_for_their_model(micro_export, tmp_path):
 
 
 def test_calibrate_refuses_an_engine_without_a_passing_check(micro_export, tmp_path):
-    from matrack_rt.calibrate import calibrate, calibration_path, engine_checks_path
+    from matrack_rt.calibrate import calibrate
+    from matrack_rt.calibration import calibration_path, engine_checks_path
     from matrack_rt.cli import main
 
     model, model_id = _pair_copy(micro_export, tmp_path)
@@ -239,7 +242,8 @@ def test_calibrate_refuses_an_engine_without_a_passing_check(micro_export, tmp_p
 
 @pytest.mark.skipif(not openvino_available(), reason="openvino not installed")
 def test_calibrate_lets_a_checked_engine_compete(micro_export, tmp_path):
-    from matrack_rt.calibrate import calibrate, engine_checks_path
+    from matrack_rt.calibrate import calibrate
+    from matrack_rt.calibration import engine_checks_path
 
     model, model_id = _pair_copy(micro_export, tmp_path, "m.int8.onnx")  # the engine runs the fp32 name
     _pair_copy(micro_export, tmp_path, "m.onnx")
@@ -257,29 +261,29 @@ def test_calibrate_lets_a_checked_engine_compete(micro_export, tmp_path):
 
 @pytest.mark.skipif(not openvino_available(), reason="openvino not installed")
 def test_engine_model_runs_the_calibrated_engine_or_falls_back(micro_export, tmp_path, monkeypatch):
-    import matrack_rt.backends as backends
-    from matrack_rt.calibrate import calibration_path
+    import matrack_rt.loader as loader
+    from matrack_rt.calibration import calibration_path
 
     model, model_id = _pair_copy(micro_export, tmp_path, "m.int8.onnx")
     _pair_copy(micro_export, tmp_path, "m.onnx")
     record = {"model_id": model_id, "cpu_count": os.cpu_count(), "intra_op_threads": 1, "spin": True,
               "engine": "openvino-f32", "engine_threads": 2, "engine_model": "m.onnx"}
     calibration_path(model).write_text(json.dumps(record))
-    be = engine_model(None, model)
+    be = load_model(None, model)
     assert isinstance(be, OpenVINOBackend) and (be.precision, be.threads, be.path.name) == ("f32", 2, "m.onnx")
     assert engine_label(be) == "openvino f32, 2 threads"
-    assert isinstance(engine_model("onnxruntime", model), OnnxModel)  # a named engine wins
-    assert engine_model(None, model, threads=1).threads == 1  # so does a thread count
+    assert isinstance(load_model("onnxruntime", model), OnnxModel)  # a named engine wins
+    assert load_model(None, model, threads=1).threads == 1  # so does a thread count
     for broken in ({"engine": "openvino-fp64"}, {"engine_threads": 0}, {"engine_model": "../m.onnx"},
                    {"model_id": "another-model"}):
         calibration_path(model).write_text(json.dumps({**record, **broken}))
-        assert isinstance(engine_model(None, model), OnnxModel), broken
+        assert isinstance(load_model(None, model), OnnxModel), broken
     calibration_path(model).write_text(json.dumps(record))
 
     def no_openvino(*a, **k):
         raise ModelFileError("the OpenVINO backend needs openvino")
 
-    monkeypatch.setattr(backends, "OpenVINOBackend", no_openvino)
+    monkeypatch.setattr(loader, "OpenVINOBackend", no_openvino)
     with pytest.warns(RuntimeWarning, match="chose openvino-f32, which cannot run here"):
-        be = engine_model(None, model)
+        be = load_model(None, model)
     assert isinstance(be, OnnxModel) and engine_label(be).startswith("onnxruntime ")

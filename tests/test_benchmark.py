@@ -225,11 +225,11 @@ def _fps_module():
     return _load_script("fps")
 
 
-def _load_script(name: str):
-    """A benchmarks/ script as a module (they are scripts, not a package)."""
+def _load_script(name: str, folder: str = "benchmarks"):
+    """A script of benchmarks/ (or selection/) as a module (they are scripts, not a package)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "benchmarks" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / folder / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -290,9 +290,10 @@ def test_ntc_ablation_restarts_run_every_segment(micro_export, tmp_path):
 
 @pytest.mark.parametrize("checkpoint, weights, depth, graph1_gflops", [
     (None, "random init", 4, (0.7, 0.9)),  # the edge configuration as it is defined
-    # what gpu.sh times by default: the shipped 112 px model (self-attention templates), and the one before
-    ("checkpoints/edge_d2n112sd10_s40.pt", "checkpoints/edge_d2n112sd10_s40.pt", 2, (0.15, 0.25)),
-    ("checkpoints/edge_d2n.pt", "checkpoints/edge_d2n.pt", 2, (0.3, 0.6)),
+    # what gpu.sh times by default: the shipped 112 px model (self-attention templates), and its joint-attention
+    # teacher (graph 1 runs the blocks on the template tokens too)
+    ("checkpoints/matrack_edge.pt", "checkpoints/matrack_edge.pt", 2, (0.15, 0.25)),
+    ("checkpoints/matrack_edge_teacher.pt", "checkpoints/matrack_edge_teacher.pt", 2, (0.25, 0.6)),
 ])
 def test_gpu_torch_benchmark_runs_on_cpu_and_writes_rows(tmp_path, checkpoint, weights, depth, graph1_gflops):
     """The GPU script's logic, on the CPU (eager only: compiling takes minutes here)."""
@@ -334,7 +335,7 @@ def test_ntc_ablation_sweep_only_stops_after_the_sweeps(micro_export, tmp_path):
     ({"1:1:0": 50.0, "1.5:3:3": 45.0, "1.5:3:10": 48.9}, "1:1:0"),
 ])
 def test_choose_lost_search_keeps_the_guard_set_within_tolerance(guard_scores, chosen):
-    choose = _load_script("choose_lost_search").choose_lost_search
+    choose = _load_script("choose_lost_search", "selection").choose_lost_search
     other = {"1:1:0": 40.0, "1.5:3:3": 50.0, "1.5:3:10": 45.0}
     assert choose({"devr5": guard_scores, "dark0": other}, "devr5", 1.0) == chosen
 
@@ -348,14 +349,14 @@ def test_choose_lost_search_keeps_the_guard_set_within_tolerance(guard_scores, c
     ({"1:1:0": 50.0, "1.5:3:3": 45.0, "1.5:3:10": 49.5}, "1:1:0", 3.0, "1:1:0"),        # 1.5:3:10 +2.25 over it: kept
 ])
 def test_choose_lost_search_keeps_the_incumbent_unless_beaten_by_the_margin(guard_scores, incumbent, margin, chosen):
-    choose = _load_script("choose_lost_search").choose_lost_search
+    choose = _load_script("choose_lost_search", "selection").choose_lost_search
     other = {"1:1:0": 40.0, "1.5:3:3": 50.0, "1.5:3:10": 45.0}
     sweeps = {"devr5": guard_scores, "dark0": other}
     assert choose(sweeps, "devr5", 1.0, incumbent=incumbent, margin=margin) == chosen
 
 
 def test_choose_lost_search_refuses_mismatched_sets():
-    choose = _load_script("choose_lost_search").choose_lost_search
+    choose = _load_script("choose_lost_search", "selection").choose_lost_search
     with pytest.raises(ValueError, match="different arms"):
         choose({"a": {"1:1:0": 1.0}, "b": {"1:1:0": 1.0, "2:2:2": 1.0}}, "a", 1.0)
     with pytest.raises(ValueError, match="baseline arm 1:1:0"):
@@ -372,7 +373,7 @@ def test_choose_lost_search_refuses_mismatched_sets():
     ({"0.0": 45.0, "0.1": 48.0, "0.3": 50.0}, "0.3"),   # only the baseline is within 1
 ])
 def test_choose_lost_threshold_from_the_threshold_sweeps(tmp_path, guard, chosen, capsys):
-    script = _load_script("choose_lost_search")
+    script = _load_script("choose_lost_search", "selection")
     synth = {"0.0": 45.0, "0.1": 41.0, "0.3": 40.0}
     reports = []
     for name, sweep in (("devr5", guard), ("synthval", synth)):
@@ -381,7 +382,7 @@ def test_choose_lost_threshold_from_the_threshold_sweeps(tmp_path, guard, chosen
         reports.append(f"{name}={path}")
     assert script.main([*reports, "--sweep", "lost_threshold", "--baseline", "0.3"]) == 0
     assert capsys.readouterr().out.strip() == chosen
-    # rule 35: the stored 0.3 kept unless beaten on the mean by more than the margin (a margin of 10 keeps it
+    # the stored 0.3 kept unless beaten on the mean by more than the margin (a margin of 10 keeps it
     # wherever the guard admits it: it is the baseline)
     assert script.main([*reports, "--sweep", "lost_threshold", "--baseline", "0.3", "--incumbent", "0.3",
                         "--margin", "10"]) == 0
@@ -394,19 +395,19 @@ def test_choose_lost_threshold_from_the_threshold_sweeps(tmp_path, guard, chosen
 
 def _ship_reports(cand: dict, fp32: dict, shipped: dict, peer: dict, se: float = 0.01, head: dict | None = None,
                   gates: dict | None = None, pc: dict | None = None):
-    """Per-set report JSONs as ``matrack-rt report --against MATrack-edge-d3b-int8 --json`` writes them:
+    """Per-set report JSONs as ``matrack-rt report --against MATrack-shipped-int8 --json`` writes them:
     AUC in [0, 1] per set for the candidate int8 (its paired gap to the shipped file = the AUC difference,
     standard error ``se``), its fp32, the shipped int8 and NanoTrack."""
     def row(auc, paired=None):
         return {"auc": auc, **({"paired": paired} if paired else {})}
 
     def gap(a, s):
-        return {"against": "MATrack-edge-d3b-int8", "mean": a - s, "sem": se}
+        return {"against": "MATrack-shipped-int8", "mean": a - s, "sem": se}
 
     reports = {}
     for s in cand:
         reports[s] = {"MATrack-c-int8": row(cand[s], gap(cand[s], shipped[s])), "MATrack-c": row(fp32[s]),
-                      "MATrack-edge-d3b-int8": row(shipped[s]), "NanoTrackV2": row(peer[s], gap(peer[s], shipped[s]))}
+                      "MATrack-shipped-int8": row(shipped[s]), "NanoTrackV2": row(peer[s], gap(peer[s], shipped[s]))}
         if head:
             reports[s]["MATrack-c-int8head"] = row(head[s], gap(head[s], shipped[s]))
         if gates:
@@ -431,14 +432,14 @@ _PEER = dict(zip(SETS, (0.56, 0.53, 0.44, 0.37, 0.44, 0.47)))
     ({**_BASE, "dev": 0.57, "dev_r5": 0.49, "synth": 0.51}, _PEER, False, {"iii_together_no_worse"}),  # -0.75
 ])
 def test_ship_check_rules(cand, peer, ships, failing):
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     out = judge(_ship_reports(cand, cand, _BASE, peer), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
     assert out["ships_on_accuracy"] is ships
     assert {r for r, ok in out["rules"].items() if not ok} == failing
 
 
 def test_ship_check_picks_the_recipe_within_the_drift_bound():
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     fp32 = {**_BASE, "dev": 0.60}
     out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER, head=fp32), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"])
     assert out["recipe"] == "MATrack-c-int8head"  # dynamic drifts -2.0 on dev/, the head recipe 0
@@ -463,7 +464,7 @@ def test_ship_check_picks_the_recipe_within_the_drift_bound():
     (("dev", "dev_r5", "synth"), "MATrack-c-int8", False),  # every named set counts
 ])
 def test_ship_check_reads_the_drift_on_the_named_sets(drift_sets, recipe, within):
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     fp32 = {**_BASE, "dev": 0.60, "dev_r5": 0.505}
     out = judge(_ship_reports(_BASE, fp32, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
                 drift_sets=drift_sets)
@@ -477,7 +478,7 @@ def test_ship_check_reads_a_drift_only_set_for_rule_iv_alone(r20_int8, within, o
     """dev_r20 holds only the candidate's own rows, paired against its fp32 file; heldout (candidate.sh's
     HELDOUT) is paired against another file than the shipped one here: either moves rule (iv) and nothing else
     (no shipped or NanoTrack rows are needed, and the paired check against the shipped file skips it)."""
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     fp32 = {**_BASE, "dev_r5": 0.53}  # the 5-restart read drifts -3.0
     reports = _ship_reports(_BASE, fp32, _BASE, _PEER)
     reports[only_set] = {"MATrack-c": {"auc": 0.51},
@@ -492,18 +493,18 @@ def test_ship_check_reads_a_drift_only_set_for_rule_iv_alone(r20_int8, within, o
 
 @pytest.mark.parametrize("drift_sets", [(), ("dev_r9",), ("dev", "night")])
 def test_ship_check_refuses_unknown_drift_sets(drift_sets):
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     with pytest.raises(ValueError, match="drift sets"):
         judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
               drift_sets=drift_sets)
 
 
 def test_ship_check_refuses_reports_paired_against_another_file():
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     reports = _ship_reports(_BASE, _BASE, _BASE, _PEER)
     with pytest.raises(ValueError, match="--against MATrack-d3n9a-int8gates"):
         judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], shipped="MATrack-d3n9a-int8gates")
-    assert judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], shipped="MATrack-edge-d3b-int8")["recipe"]
+    assert judge(reports, "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"], shipped="MATrack-shipped-int8")["recipe"]
 
 
 def test_ntc_ablation_single_threshold_is_set_not_swept(micro_export, tmp_path):
@@ -519,7 +520,7 @@ def test_fps_default_row_is_the_calibrated_engine(micro_export, tmp_path):
     import shutil
 
     from matrack_rt import OnnxModel
-    from matrack_rt.calibrate import calibration_path
+    from matrack_rt.calibration import calibration_path
     from matrack_rt.graph_io import ntc_path_for
 
     _, g1 = micro_export
@@ -546,7 +547,7 @@ def test_fps_default_row_is_the_calibrated_engine(micro_export, tmp_path):
     ({"dev": 50.0, "synthetic": 50.0}, {"dev": 51.004, "synthetic": 49.996}, {"dev": 1.0, "synthetic": -0.0}, 5),
 ])
 def test_engine_drift_record(reference, engine, drift, restarts):
-    from matrack_rt.calibrate import engine_check_failure
+    from matrack_rt.calibration import engine_check_failure
 
     rec = _load_script("engine_drift").drift_record("id1", reference, {"openvino-bf16": engine}, "cmd", restarts)
     assert rec["model_id"] == "id1" and rec["bound"] == 1.0 and rec["command"] == "cmd"
@@ -606,21 +607,11 @@ def _noise_sequence(root: Path, frames: int, hidden: range, seed: int) -> Path:
 def test_hidden_targets_counts_what_the_tracker_says_while_the_target_is_out(micro_export, tmp_path):
     _, g1 = micro_export
     root = _noise_sequence(tmp_path / "set", 10, range(3, 7), seed=7)
-    out = _load_script("hidden_targets").diagnose(str(g1), str(root))
+    out = _load_script("hidden_targets", "selection").diagnose(str(g1), str(root))
     assert list(out) == ["s1"]
     r = out["s1"]
     assert r["hidden_frames"] == 4 and 0 <= r["ok_while_hidden"] <= 4
     assert r["frames_to_recover"] is None or 0 <= r["frames_to_recover"] <= 2
-
-
-def test_wide_search_counts_hits_per_widening_factor(micro_export, tmp_path):
-    _, g1 = micro_export
-    root = _noise_sequence(tmp_path / "set", 13, range(7, 8), seed=11)
-    script = _load_script("wide_search")
-    out = script.measure(str(g1), str(root), every=3)
-    # frames 1, 4, 7 (hidden: skipped), 10: three regions per factor and offset
-    assert [(r["widen"], r["offset"]) for r in out["rows"]] == [(w, o) for w in script.WIDENS for o in script.OFFSETS]
-    assert all(r["regions"] == 3 and 0 <= r["hit_rate"] <= 1 for r in out["rows"])
 
 
 @pytest.mark.parametrize("widen", [1.0, 2.0, 3.0])
@@ -639,22 +630,22 @@ def test_search_region_widens_the_trackers_region(micro_export, widen):
 @pytest.mark.parametrize("env, message", [
     ({"RECIPES": "int8 int8gates int8fast"}, "unknown recipe 'int8fast' in RECIPES"),  # refused before any file is read
     ({"RECIPES": "int8 int8pc"}, "data/dev_night is missing"),                         # known recipes: on to the data check
-    ({"LOST_SEARCHES": "1.5:3:10,1.5:3:3"}, "must include the hold-still arm 1:1:0"),  # session 28's judge stopped there
+    ({"LOST_SEARCHES": "1.5:3:10,1.5:3:3"}, "must include the hold-still arm 1:1:0"),
     ({"LOST_SEARCHES": "1.5:3:10,1:1:0"}, "data/dev_night is missing"),
     ({"LOST_SEARCHES": "1:1:0:0.3:10"}, "must include the hold-still arm 1:1:0"),      # an arm that begins 1:1:0 is not it
-    ({"INCUMBENT_SEARCH": "1.5:3:9"}, "INCUMBENT_SEARCH 1.5:3:9 must be one of LOST_SEARCHES"),  # rule 35
+    ({"INCUMBENT_SEARCH": "1.5:3:9"}, "INCUMBENT_SEARCH 1.5:3:9 must be one of LOST_SEARCHES"),
     ({"INCUMBENT_SEARCH": "1.5:3:10"}, "data/dev_night is missing"),                   # one of the default arms
     ({"INCUMBENT_SEARCH": "1.5:3:1", "LOST_SEARCHES": "1:1:0,1.5:3:10"}, "must be one of LOST_SEARCHES"),  # not a prefix match
 ])
 def test_candidate_script_checks_its_arguments_first(tmp_path, env, message):
-    run = subprocess.run(["bash", str(ROOT / "benchmarks" / "candidate.sh"), "ckpt.pt", "x"], cwd=tmp_path,
+    run = subprocess.run(["bash", str(ROOT / "selection" / "candidate.sh"), "ckpt.pt", "x"], cwd=tmp_path,
                          env={"PATH": "/usr/bin:/bin", **env}, capture_output=True, text=True)
     assert run.returncode == 2 and message in run.stderr
     assert not any(tmp_path.iterdir())  # nothing written
 
 
 @pytest.mark.parametrize("flags, isa", [
-    ("fpu avx2 fma", ["avx2"]),                                                   # the AVX2 EPYC of session 19
+    ("fpu avx2 fma", ["avx2"]),                                                   # an AVX2 EPYC
     ("avx2 avx512f avx512_vnni avx512_bf16 amx_bf16 amx_int8", ["avx2", "avx512f", "avx512_vnni", "avx512_bf16",
                                                                 "amx_int8", "amx_bf16"]),  # the AMX Xeon
     (None, []),                                                                   # no /proc/cpuinfo
@@ -683,11 +674,11 @@ def _vanish_row(test_scene, passed=None, followed=30, fails_at=None):
     (_vanish_row(True, 28, followed=34), True),  # more scenes followed, a higher rate
     (_vanish_row(True, 23), False),             # one scene fewer
     (_vanish_row(True, 25, followed=32), False),  # more passes but a lower rate (78% < 80%)
-    (_vanish_row(False, 30), False),            # the CI's scene fails: session 19's stage
+    (_vanish_row(False, 30), False),            # the CI's scene fails
 ])
 def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
-    judge = _load_script("ship_check").judge
-    vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 24)}
+    judge = _load_script("ship_check", "selection").judge
+    vanish = {"MATrack-c-int8": cand, "MATrack-shipped-int8": _vanish_row(True, 24)}
     out = judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
                 vanish=vanish, vanish_rule="rate")
     assert out["rules"]["v_says_lost"] is holds and out["ships_on_accuracy"] is holds
@@ -695,7 +686,7 @@ def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
                                       ["dark_s0", "dark_s1", "dark_s2"])["rules"]  # no probe: rules (i)-(iv)
     with pytest.raises(ValueError, match=r"rows \['MATrack-c-int8'\] missing"):
         judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
-              vanish={"MATrack-edge-d3b-int8": _vanish_row(True, 24)})
+              vanish={"MATrack-shipped-int8": _vanish_row(True, 24)})
 
 
 # the shipped row fails seeds 0-5 of the 30 it followed (24 pass); the candidate's rows fail the seeds named
@@ -709,8 +700,8 @@ def test_ship_check_rule_v_reads_the_vanish_probe(cand, holds):
     (_vanish_row(True, followed=20, fails_at=range(14, 20)), 6, 6, True),  # scenes 20-29 not followed: unpaired
 ])
 def test_ship_check_rule_v_paired_form_is_a_sign_test_over_seeds(cand, losses, wins, holds):
-    module = _load_script("ship_check")
-    vanish = {"MATrack-c-int8": cand, "MATrack-edge-d3b-int8": _vanish_row(True, 24)}
+    module = _load_script("ship_check", "selection")
+    vanish = {"MATrack-c-int8": cand, "MATrack-shipped-int8": _vanish_row(True, 24)}
     out = module.judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
                        vanish=vanish)  # paired is the default form
     v = out["vanish"]
@@ -719,7 +710,7 @@ def test_ship_check_rule_v_paired_form_is_a_sign_test_over_seeds(cand, losses, w
 
 
 def test_ship_check_refuses_an_unknown_vanish_rule():
-    judge = _load_script("ship_check").judge
+    judge = _load_script("ship_check", "selection").judge
     with pytest.raises(ValueError, match=r"vanish rule 'ratio': expected one of \['paired', 'rate'\]"):
         judge(_ship_reports(_BASE, _BASE, _BASE, _PEER), "MATrack-c", ["dark_s0", "dark_s1", "dark_s2"],
               vanish_rule="ratio")
@@ -727,7 +718,7 @@ def test_ship_check_refuses_an_unknown_vanish_rule():
 
 def test_vanish_probe_writes_named_rows_and_exits_on_the_test_scene(micro_export, tmp_path):
     _, g1 = micro_export
-    script = _load_script("vanish_probe")
+    script = _load_script("vanish_probe", "selection")
     out = tmp_path / "vanish.json"
     rc = script.main([str(g1), "--scenes", "1", "--names", "MATrack-m", "--json", str(out)])
     (row,) = json.loads(out.read_text())["rows"]
@@ -768,94 +759,6 @@ def test_ort_modes_benchmark_rejects_bad_arguments(micro_export, args, message):
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "ort_modes.py"), *args], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr
-
-
-@pytest.mark.parametrize("a, b, iou", [
-    ((0, 0, 10, 10), (0, 0, 10, 10), 1.0),   # a box at the frame's top-left corner is a box (pysot's rule says not)
-    ((0, 0, 10, 10), (5, 0, 10, 10), 50 / 150),
-    ((0, 0, 10, 10), (20, 20, 5, 5), 0.0),
-    ((2, 3, 4, 6), (2, 3, 2, 6), 0.5),
-])
-def test_update_diag_box_iou(a, b, iou):
-    assert _load_script("update_diag").box_iou(np.array(a, float), np.array(b, float)) == pytest.approx(iou)
-
-
-def test_update_diag_summary_counts_bad_candidates_and_the_floor():
-    diag = _load_script("update_diag")
-    # (sequence, frame, peak score, s_c, taken, IoU): four taken with a wrong box or none, four right, two not taken
-    rows = np.array([(0, 10, 0.2, 0.5, 1, 0.1), (0, 20, 0.4, 0.5, 1, -1.0), (0, 30, 0.6, 0.5, 1, 0.3),
-                     (0, 40, 0.8, 0.5, 1, 0.45), (1, 10, 0.5, 0.5, 1, 0.9), (1, 20, 0.7, 0.5, 1, 0.8),
-                     (1, 30, 0.9, 0.5, 1, 0.7), (1, 40, 0.95, 0.5, 1, 0.6), (2, 10, 0.1, 0.2, 0, 0.0),
-                     (2, 20, 0.99, 0.9, 0, 0.9)])
-    lines = diag.summary(rows)
-    assert lines[0] == "NTC runs 10, taken 8, taken with IoU < 0.5 4 (50%)"
-    # the median of the bad peaks (0.2, 0.4, 0.6, 0.8) is 0.5: it keeps the good ones at 0.7, 0.9, 0.95 and 0.5 -> 100%
-    assert "peak score 0.500, keeps 100% of the good taken" in lines[1]
-    assert "peak score 0.650, keeps 75% of the good taken" in lines[2]  # 75th percentile of the bad peaks
-
-
-@pytest.mark.parametrize("mode, crop_on", [("tracked", "box"), ("truth", "truth"), ("jitter", "near_truth")])
-def test_template_probe_crops_the_candidate_on_the_box_its_mode_names(mode, crop_on):
-    from fakes import ScriptedBackend
-
-    from matrack_rt.geometry import crop
-    from matrack_rt.tracker import template_region
-
-    probe = _load_script("template_probe")
-    rng = np.random.default_rng(3)
-    frame = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
-    truth = np.tile([30.0, 30.0, 24.0, 18.0], (12, 1))
-    truth[0] = (60, 40, 20, 20)
-    backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 12)  # s_c 0.6: in the fake's band (0.5, 1)
-    t = probe.TemplateProbeTracker(backend, mode, truth, np.ones(len(truth), bool), seed=0)
-    t.init(frame, truth[0])
-    results = [t.track(frame) for _ in range(10)]
-    assert results[-1].template_updated and len(backend.candidates) == 2  # init's encoding, then frame 10's
-    at_truth = crop(frame, template_region(truth[10], backend.metadata))[None]
-    at_box = crop(frame, template_region(np.array(results[-1].box), backend.metadata))[None]
-    got = backend.candidates[-1]
-    assert not np.array_equal(at_truth, at_box)
-    if crop_on == "box":
-        np.testing.assert_array_equal(got, at_box)
-    elif crop_on == "truth":
-        np.testing.assert_array_equal(got, at_truth)
-    else:  # jittered around the truth: neither crop exactly
-        assert not np.array_equal(got, at_truth) and not np.array_equal(got, at_box)
-
-
-def test_template_probe_frozen_never_updates_and_refuses_unknown_modes(capsys):
-    from fakes import ScriptedBackend
-
-    probe = _load_script("template_probe")
-    backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 25)
-    t = probe.TemplateProbeTracker(backend, "frozen", np.tile([30.0, 30.0, 24.0, 18.0], (26, 1)), np.ones(26, bool),
-                                   seed=0)
-    t.init(np.zeros((120, 160, 3), np.uint8), (60, 40, 20, 20))
-    assert not any(t.track(np.zeros((120, 160, 3), np.uint8)).template_updated for _ in range(25))
-    assert probe.main(["m.onnx", "synthetic", "root", "tracked,oracle"]) == 2
-    assert "unknown mode(s) ['oracle']" in capsys.readouterr().err
-
-
-def test_template_probe_refine_takes_a_second_look_at_each_ntc_check():
-    from fakes import ScriptedBackend
-
-    from matrack_rt.geometry import crop
-    from matrack_rt.tracker import template_region
-
-    probe = _load_script("template_probe")
-    frame = np.random.default_rng(4).integers(0, 255, (120, 160, 3), dtype=np.uint8)
-    truth = np.tile([60.0, 40.0, 20.0, 20.0], (12, 1))
-    runs = {}
-    for mode in ("tracked", "refine"):
-        backend = ScriptedBackend([(0.9, (1, 1), (0.2, 0.2), 0.6)] * 14)  # the peak off the crop's centre
-        t = probe.TemplateProbeTracker(backend, mode, truth, np.ones(len(truth), bool), seed=0)
-        t.init(frame, truth[0])
-        results = [t.track(frame) for _ in range(10)]
-        runs[mode] = (backend.calls, backend.candidates[-1], results[-1].box)
-    assert runs["tracked"][0] == 10 and runs["refine"][0] == 11  # one more graph-1 run, at frame 10's NTC check
-    np.testing.assert_array_equal(runs["tracked"][1], crop(frame, template_region(np.array(runs["tracked"][2]),
-                                                                                   ScriptedBackend([]).metadata))[None])
-    assert not np.array_equal(runs["refine"][1], runs["tracked"][1])  # cropped on the second look's box
 
 
 @pytest.mark.parametrize("args, message", [

@@ -184,9 +184,11 @@ def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_ex
     import json
     import os
 
-    from matrack_rt import OnnxModel
-    from matrack_rt.calibrate import calibrate, calibration_path
+    from matrack_rt import OnnxModel, Tracker
+    from matrack_rt.calibrate import calibrate
+    from matrack_rt.calibration import calibration_path
     from matrack_rt.cli import main
+    from matrack_rt.loader import onnx_model
     from matrack_rt.session import usable_physical_cores
 
     _, g1 = micro_export
@@ -198,14 +200,16 @@ def test_calibration_is_written_and_used_only_for_its_model_and_machine(micro_ex
     assert path.name == "m.threads.json" and json.loads(path.read_text())["model_id"] == rec["model_id"]
     n = min(os.cpu_count() or 1, 4)
     assert len(rec["fps"]) == 2 * n and rec["intra_op_threads"] in range(1, n + 1)
-    om = OnnxModel(model)
+    om = onnx_model(model)  # the loader applies the calibration; OnnxModel alone takes what it is given
     assert om.calibrated and (om.intra_op_threads, om.spin) == (rec["intra_op_threads"], rec["spin"])
-    assert OnnxModel(model, intra_op_threads=0).calibrated is False  # an explicit choice wins
+    assert Tracker(model).model.calibrated  # a Tracker built from a path goes through the loader
+    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == usable_physical_cores()
+    assert onnx_model(model, intra_op_threads=0).calibrated is False  # an explicit choice wins
     for change in ({"model_id": "someone-else"}, {"cpu_count": 999}, {"intra_op_threads": "two"}):
         path.write_text(json.dumps({**rec, **change}))
-        assert not OnnxModel(model).calibrated
+        assert not onnx_model(model).calibrated
     path.write_text("{ not json")
-    assert not OnnxModel(model).calibrated and OnnxModel(model).intra_op_threads == usable_physical_cores()
+    assert not onnx_model(model).calibrated and onnx_model(model).intra_op_threads == usable_physical_cores()
     assert main(["calibrate", str(model), "--frames", "5", "--out", str(tmp_path / "no" / "dir.json")]) == 2
 
 

@@ -12,11 +12,12 @@ from .errors import (  # noqa: E402
 )
 
 from .session import LostSearch, ModelMetadata, OnnxModel, default_providers  # noqa: E402
-from .tracker import Tracker, TrackResult, default_model_path  # noqa: E402
+from .loader import default_model_path, load_model  # noqa: E402
+from .tracker import Tracker, TrackResult  # noqa: E402
 
 __all__ = [
     "__version__", "Tracker", "TrackResult", "OnnxModel", "ModelMetadata", "LostSearch", "default_providers",
-    "default_model_path", "MATrackError", "InvalidFrameError", "FrameTypeError", "InvalidBoxError",
+    "default_model_path", "load_model", "MATrackError", "InvalidFrameError", "FrameTypeError", "InvalidBoxError",
     "BoxTypeError", "NotInitializedError", "ModelFileError", "ModelMismatchError", "ConfigError",
     "DatasetError", "WeightsError",
 ]

@@ -8,7 +8,8 @@
 
 Both read and check the graphs' metadata exactly as :class:`~matrack_rt.OnnxModel` does (the pair
 must share one model id), so a ``Tracker`` runs unchanged on any of them:
-``Tracker(OpenVINOBackend("models/matrack_edge.onnx"))``.
+``Tracker(OpenVINOBackend("models/matrack_edge.onnx"))``. :func:`matrack_rt.loader.load_model` picks one
+by engine name.
 """
 
 from __future__ import annotations
@@ -21,14 +22,9 @@ import numpy as np
 
 from .errors import ConfigError, ModelFileError, ModelMismatchError
 from .graph_io import (
-    GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
+    GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_BACKBONE, ROLE_NTC, find_ntc_path,
 )
 from .session import ModelMetadata, read_metadata
-
-BACKENDS = ("onnxruntime", "openvino", "opencv")
-# what `--engine` names on the command line: OpenVINO with its precision spelled out, never its default
-ENGINES = ("onnxruntime", "openvino-f32", "openvino-bf16", "opencv")
-
 
 def _pair_metadata(path: Path, ntc_path: Path) -> ModelMetadata:
     for p in (path, ntc_path):
@@ -49,7 +45,7 @@ def _paths(path, ntc_path) -> tuple[Path, Path]:
     if not isinstance(path, (str, os.PathLike)):
         raise ModelFileError(f"model must be a path to an .onnx file, got {type(path).__name__}")
     p = Path(path)
-    return p, Path(ntc_path) if ntc_path is not None else Path(ntc_path_for(str(p)))
+    return p, Path(ntc_path) if ntc_path is not None else find_ntc_path(p)
 
 
 class OpenCVDnnBackend:
@@ -137,62 +133,6 @@ def _precision_name(element_type) -> str:
     """OpenVINO's element type as this module spells precisions (``<Type: 'float32'>`` -> ``f32``)."""
     name = str(getattr(element_type, "get_type_name", lambda: element_type)())
     return {"f32": "f32", "float32": "f32", "bf16": "bf16", "bfloat16": "bf16"}.get(name, name)
-
-
-def make_backend(kind: str, path, **options):
-    """``onnxruntime`` (:class:`~matrack_rt.OnnxModel`), ``openvino`` or ``opencv`` by name."""
-    if kind == "onnxruntime":
-        from .session import OnnxModel
-
-        threads = options.pop("threads", None)
-        return OnnxModel(path, intra_op_threads=threads, **options)
-    if kind == "openvino":
-        return OpenVINOBackend(path, **options)
-    if kind == "opencv":
-        return OpenCVDnnBackend(path, **options)
-    raise ConfigError(f"unknown backend {kind!r}; expected one of {BACKENDS}")
-
-
-def engine_model(engine: str | None, model=None, threads: int | None = None):
-    """The graph pair of ``model`` on ``engine`` (one of :data:`ENGINES`), ready for ``Tracker(...)``.
-
-    With no ``model``, onnxruntime loads the shipped default (the dynamic-int8 graph, an onnxruntime
-    recipe) and the other engines the shipped fp32 graph beside it. ``threads``: graph-1 threads
-    (onnxruntime: None = the model's default; OpenVINO: None = 1; OpenCV: its own pool).
-
-    ``engine=None``: the engine this machine's calibration chose for ``model``
-    (``matrack-rt calibrate --engines ...``, see :mod:`matrack_rt.calibrate`), else onnxruntime. A
-    calibrated engine that cannot load here (say OpenVINO was uninstalled since) is reported with a
-    warning and onnxruntime runs instead."""
-    if engine is not None and engine not in ENGINES:
-        raise ConfigError(f"unknown engine {engine!r}; expected one of {ENGINES}")
-    if model is None:
-        from .tracker import default_model_path
-
-        default = default_model_path()
-        model = default if engine in (None, "onnxruntime") else default.with_name("matrack_edge.onnx")
-    if engine is None:
-        from .calibrate import calibrated_engine, calibration_path
-
-        choice = None
-        if isinstance(model, (str, os.PathLike)) and Path(model).is_file():
-            choice = calibrated_engine(model, read_metadata(model).get("matrack_rt.model_id", ""))
-        if choice is None:
-            return make_backend("onnxruntime", model, threads=threads)
-        name, calibrated_threads, graph = choice
-        try:
-            return engine_model(name, graph, threads or calibrated_threads)
-        except ModelFileError as exc:
-            import warnings
-
-            warnings.warn(f"{calibration_path(model)} chose {name}, which cannot run here ({exc}); "
-                          "running onnxruntime instead", RuntimeWarning, stacklevel=2)
-            return make_backend("onnxruntime", model, threads=threads)
-    if engine == "onnxruntime":
-        return make_backend("onnxruntime", model, threads=threads)
-    if engine == "opencv":
-        return OpenCVDnnBackend(model, threads=threads)
-    return OpenVINOBackend(model, precision=engine.removeprefix("openvino-"), threads=threads or 1)
 
 
 def engine_label(backend) -> str:

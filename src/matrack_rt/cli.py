@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .backends import ENGINES
+from .loader import ENGINES
 from .errors import DatasetError, MATrackError
 
 
@@ -56,7 +56,8 @@ class FrameList:
 
 
 def cmd_track(args) -> int:
-    from .backends import engine_label, engine_model
+    from .backends import engine_label
+    from .loader import load_model
     from .track_loop import check_writable, run_track
     from .tracker import Tracker
     from .video import SourceError, open_source
@@ -67,7 +68,7 @@ def cmd_track(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None:  # refuse an unwritable output before opening streams or models
         check_writable(out)
-    tracker = Tracker(engine_model(args.engine, args.model, args.threads))
+    tracker = Tracker(load_model(args.engine, args.model, args.threads))
     try:
         src = open_source(args.source, True if args.live else None, reconnect_attempts=args.reconnect)
     except SourceError as exc:
@@ -169,7 +170,8 @@ def cmd_darken(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .backends import engine_label, engine_model
+    from .backends import engine_label
+    from .loader import load_model
     from .eval.metrics import ope_scores
     from .synth import EVAL_SEED_BASE, SceneConfig, make_sequence
     from .track_loop import run_track
@@ -179,7 +181,7 @@ def cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # Procedural backgrounds: the demo needs only the runtime install.
     seq = make_sequence(EVAL_SEED_BASE + args.seed, args.frames, SceneConfig(backgrounds="procedural"))
-    tracker = Tracker(engine_model(args.engine, args.model, args.threads))
+    tracker = Tracker(load_model(args.engine, args.model, args.threads))
     summary = run_track(tracker, FrameList(seq.frames), seq.boxes[0], out / "boxes.txt", out / "demo.mp4",
                         not args.quiet)
     scores = ope_scores(np.array(summary.boxes), seq.boxes)

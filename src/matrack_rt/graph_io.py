@@ -8,11 +8,14 @@ Graph 2 (NTC, the template side), run at init and when an update is possible: gr
 outputs and the two template crops (uint8 (1, T, T, 3) BGR: the static one and the candidate dynamic
 one) in; the confidence s_c in (0, 1) and the template tokens of that pair out. The template tokens
 do not depend on the search frame (stem + MHB template fusion, paper eq. 1-2), so the runtime keeps
-them and graph 1 never recomputes them: 12% of graph 1's time on the edge model (benchmarks/results).
+them and graph 1 never recomputes them (12% of graph 1's time on the edge model).
 At init there are no tokens yet: the runtime feeds zeros and reads only ``template_tokens``.
 For a model with ``template_attention = "self"`` the template tokens are graph 2's cache of the whole
 template stream (``MATrackConfig.template_token_rows`` rows); the contract is the same.
 """
+
+import os
+from pathlib import Path
 
 GRAPH1_INPUTS = ("template_tokens", "search")
 GRAPH1_OUTPUTS = ("score_map", "size_map", "offset_map", "search_tokens", "dynamic_tokens")
@@ -46,8 +49,32 @@ FORMAT_VERSION = "2"  # 1: graph 1 took the three crops (no template caching)
 INPUT_FORMAT = "uint8 NHWC BGR 0..255"
 
 
+# graph-1 variants beside the fp32 graph X.onnx, as export/quantize.py names them (X.int8.onnx, ...)
+VARIANT_SUFFIXES = (".int8", ".int8h", ".int8s", ".fp16")
+
+
 def ntc_path_for(graph1_path: str) -> str:
-    """Where graph 2 lies beside graph 1: ``name.onnx`` -> ``name.ntc.onnx``."""
+    """Where graph 2 of graph 1 is written: ``name.onnx`` -> ``name.ntc.onnx``."""
     if graph1_path.endswith(".onnx"):
         return graph1_path[: -len(".onnx")] + ".ntc.onnx"
     return graph1_path + ".ntc.onnx"
+
+
+def fp32_graph_of(graph1_path: str | os.PathLike) -> Path:
+    """The fp32 graph of a variant file: ``X.int8.onnx`` -> ``X.onnx`` (an fp32 path is returned as is)."""
+    p = Path(graph1_path)
+    for suffix in VARIANT_SUFFIXES:
+        if p.name.endswith(suffix + ".onnx"):
+            return p.with_name(p.name[: -len(suffix + ".onnx")] + ".onnx")
+    return p
+
+
+def find_ntc_path(graph1_path: str | os.PathLike) -> Path:
+    """Graph 2 of graph 1 as loaders look for it: ``name.ntc.onnx`` beside it, else the fp32 graph's.
+
+    A quantized variant changes graph 1 only (graph 2 runs every 10th frame at most and stays fp32), so
+    ``X.int8.onnx`` shares ``X.ntc.onnx`` with ``X.onnx`` rather than shipping a second copy of the same
+    bytes. When neither exists, the path beside graph 1 is returned, for the caller's error message."""
+    own = Path(ntc_path_for(str(graph1_path)))
+    shared = Path(ntc_path_for(str(fp32_graph_of(graph1_path))))
+    return own if own.is_file() or not shared.is_file() else shared

@@ -15,12 +15,11 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from .calibrate import read_calibration
 from .config import MATrackConfig
 from .errors import ConfigError, ModelFileError, ModelMismatchError
 from .graph_io import (
     FORMAT_VERSION, GRAPH1_INPUTS, GRAPH1_OUTPUTS, GRAPH2_INPUTS, GRAPH2_OUTPUTS, INPUT_FORMAT,
-    ROLE_BACKBONE, ROLE_NTC, ntc_path_for,
+    ROLE_BACKBONE, ROLE_NTC, find_ntc_path, ntc_path_for,
 )
 
 # Runtime settings a graph's metadata may recommend (key matrack_rt.<name>) and Tracker takes: the upper bound of
@@ -282,8 +281,8 @@ def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "
     cores and ``matrack-rt calibrate`` measures the machine at hand. The count is given explicitly
     rather than left at onnxruntime's 0: 0 uses the same number of threads but pins them to cores
     (an explicit count does not), and on a shared host a pinned thread cannot leave a busy core. Speed
-    does not decide it: in fps.py with settled, reshuffled turns (fps_cpu_session9_settled.json, int8
-    by whole run) pinned 0 read 0.86x explicit 2 for one model and 1.03x for the other.
+    does not decide it: in fps.py with settled, reshuffled turns (int8, by whole run) pinned 0 read
+    0.86x explicit 2 for one model and 1.03x for the other.
     """
     if "matrack_rt.intra_op_threads" in props:
         try:
@@ -296,7 +295,7 @@ def default_intra_op_threads(props: dict[str, str], sysfs: str | os.PathLike = "
 # onnxruntime graph rewrites the runtime turns off, each measured slower than what it replaces.
 # SkipLayerNormFusion merges a residual Add and the LayerNorm after it into one SkipLayerNormalization
 # node; on graph 1 that node took 105 us against ~35 us for the Add and LayerNorm it replaced (per-node
-# profile, 1 thread, AVX2 AMD EPYC, session 32). Graph 1 as a whole gains within noise (ort_modes.py:
+# profile, 1 thread, AVX2 AMD EPYC). Graph 1 as a whole gains within noise (ort_modes.py:
 # 1.006x at 1 thread, 1.002x at 2; outputs equal within 1.5e-6); `fps.py --ablations` times both ways.
 # CPU sessions only: on a GPU provider the fused kernel is the fast one.
 CPU_DISABLED_OPTIMIZERS = ("SkipLayerNormFusion",)
@@ -347,15 +346,15 @@ class OnnxModel:
 
     Args:
         path: graph 1 (backbone + head). Graph 2 is ``ntc_path`` or, by default, the file beside it
-            named ``<name>.ntc.onnx`` for ``<name>.onnx``.
+            named ``<name>.ntc.onnx`` for ``<name>.onnx`` (for a variant ``<name>.int8.onnx`` without
+            its own, the fp32 graph's ``<name>.ntc.onnx``: :func:`~matrack_rt.graph_io.find_ntc_path`).
         providers: onnxruntime execution providers; default :func:`default_providers`.
-        intra_op_threads: graph-1 threads; ``None`` (default) = this machine's calibration
-            (``matrack-rt calibrate``, a ``<name>.threads.json`` beside the model for this model id
-            and core count), else :func:`default_intra_op_threads` (the model's recommendation,
-            else all cores); 0 = all cores. Graph 2 (NTC + template encoding, every 10th frame at
-            most) runs on one thread.
-        spin: let idle intra-op threads spin (onnxruntime's default) or sleep; ``None`` = the
-            calibration's choice, else spin.
+        intra_op_threads: graph-1 threads; ``None`` (default) = :func:`default_intra_op_threads` (the
+            model's recommendation, else the usable physical cores); 0 = all cores. Graph 2 (NTC +
+            template encoding, every 10th frame at most) runs on one thread. This machine's
+            calibration (``matrack-rt calibrate``) is applied by :func:`matrack_rt.loader.load_model`
+            and ``Tracker``, which pass its choice here.
+        spin: let idle intra-op threads spin (``None`` or True, onnxruntime's default) or sleep.
     """
 
     def __init__(self, path: str | os.PathLike, ntc_path: str | os.PathLike | None = None, *,
@@ -368,22 +367,16 @@ class OnnxModel:
         if not isinstance(path, (str, os.PathLike)):
             raise ModelFileError(f"model must be a path to an .onnx file, got {type(path).__name__}")
         self.path = Path(path)
-        self.ntc_path = Path(ntc_path) if ntc_path is not None else Path(ntc_path_for(str(self.path)))
+        self.ntc_path = Path(ntc_path) if ntc_path is not None else find_ntc_path(self.path)
         self.providers = list(providers) if providers is not None else default_providers()
         unknown = [p for p in self.providers if p not in ort.get_available_providers()]
         if unknown:
             raise ModelMismatchError(f"providers {unknown} not available; this onnxruntime offers {ort.get_available_providers()}")
         self._g1 = _session(self.path, self.providers, intra_op_threads or 0, spin is not False)
-        self.calibrated = False
+        self.calibrated = False  # set by matrack_rt.loader when this machine's calibration chose the threads
         if intra_op_threads is None:
-            props = self._g1.get_modelmeta().custom_metadata_map
-            calib = read_calibration(self.path, props.get("matrack_rt.model_id", ""))
-            if calib is not None:  # measured on this machine by `matrack-rt calibrate`
-                intra_op_threads, self.calibrated = calib["intra_op_threads"], True
-                spin = calib["spin"] if spin is None else spin
-            else:
-                intra_op_threads = default_intra_op_threads(props)
-            if intra_op_threads or spin is False:  # rebuild with the choice (metadata needs a session to read)
+            intra_op_threads = default_intra_op_threads(self._g1.get_modelmeta().custom_metadata_map)
+            if intra_op_threads:  # rebuild with the choice (metadata needs a session to read)
                 self._g1 = _session(self.path, self.providers, intra_op_threads, spin is not False)
         spin = spin is not False
         self.spin = spin

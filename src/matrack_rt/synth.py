@@ -121,7 +121,7 @@ class Sprite:
     scale: float = 1.0
     scale_rate: float = 0.0
     # canvas box (x, y, w, h) the texture was cut from, or None: a target cut from its own background is
-    # camouflaged there (the held-out failure of session 22, night_1000000: a slow walk onto that patch)
+    # camouflaged there (a held-out failure, night_1000000: a slow walk onto that patch)
     origin: np.ndarray | None = None
 
     @property

@@ -15,8 +15,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field, replace
-from importlib import resources
-from pathlib import Path
 from typing import Protocol
 
 import cv2
@@ -30,29 +28,10 @@ from .geometry import (
     CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, led_box,
     lost_search_scale, rect_from_box, scan_centres, update_velocity,
 )
-from .session import LostSearch, ModelMetadata, OnnxModel, check_runtime_setting, encode_templates
+from .loader import default_model_path, load_model, onnx_model
+from .session import LostSearch, ModelMetadata, check_runtime_setting, encode_templates
 
-# The int8 variant (dynamic int8 MatMuls): its AUC is within about a point of the fp32 graph
-# (58.3 vs 58.8 on dev/ one pass, 50.2 vs 50.7 with 5 restarts, 52.9 vs 51.8 synthetic) and it is
-# the fastest variant (models/MODEL_CARD.md).
-DEFAULT_MODEL_FILE = "matrack_edge.int8.onnx"
 DEFAULT_LOST_THRESHOLD = 0.2
-
-
-def default_model_path() -> Path:
-    """The shipped model: inside the installed wheel (``matrack_rt/_models``), or the source tree's
-    ``models/`` folder for an editable install."""
-    candidates = [
-        Path(str(resources.files("matrack_rt"))) / "_models" / DEFAULT_MODEL_FILE,
-        Path(__file__).resolve().parents[2] / "models" / DEFAULT_MODEL_FILE,
-    ]
-    for path in candidates:
-        if path.is_file():
-            return path
-    raise ModelFileError(
-        f"the default model {DEFAULT_MODEL_FILE} was not found (looked in "
-        f"{', '.join(str(c.parent) for c in candidates)}); pass a model path"
-    )
 
 
 class Backend(Protocol):
@@ -172,9 +151,9 @@ class Tracker:
             ``providers`` or ``intra_op_threads`` is given (else onnxruntime).
         ntc_model: path of graph 2 when it is not beside graph 1 as ``<name>.ntc.onnx``.
         providers: onnxruntime execution providers (default: the best available, CPU last).
-        intra_op_threads: graph-1 onnxruntime threads; None (default) = the model's
-            recommendation, else 1 for small graphs such as edge (faster end to end on a small
-            CPU), all cores for big ones; 0 = all cores.
+        intra_op_threads: graph-1 onnxruntime threads; None (default) = this machine's calibration
+            (``matrack-rt calibrate``), else the model's recommendation (its metadata), else the
+            usable physical cores; 0 = all cores.
         hanning: multiply the score map by a Hanning window before taking the peak.
         window_power: the window's power (1: OSTrack's Hanning window; below 1 flatter, 0: none).
             Default: the model's metadata (``matrack_rt.window_power``), else 1.
@@ -209,13 +188,11 @@ class Tracker:
                  template_updates: bool = True, lost_search: LostSearch | None = None,
                  window_power: float | None = None, motion_lead: float | None = None) -> None:
         if model is None and ntc_model is None and providers is None and intra_op_threads is None:
-            from .backends import engine_model
-
-            model = engine_model(None)  # the shipped model; the engine calibrated here, else onnxruntime
+            model = load_model()  # the shipped model; the engine calibrated here, else onnxruntime
         elif model is None:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
-            model = OnnxModel(model, ntc_model, providers=providers, intra_op_threads=intra_op_threads)
+            model = onnx_model(model, ntc_model, providers=providers, intra_op_threads=intra_op_threads)
         elif not all(hasattr(model, a) for a in ("run_graph1", "run_ntc", "metadata")):
             raise ModelFileError(f"model must be a path, an OnnxModel or a backend, got {type(model).__name__}")
         self.model: Backend = model

@@ -589,9 +589,15 @@ def test_shipped_training_configs_parse(path):
         load_teacher(dataclasses.replace(cfg.distill, teacher=teachers[0] if len(teachers) == 1 else teachers), mcfg)
 
 
-def test_edge_real_resumes_from_the_committed_checkpoint_path():
-    cfg = TrainConfig.load(Path(__file__).resolve().parents[2] / "configs" / "edge_real.toml")
-    assert cfg.resume_from == "checkpoints/edge_real.pt" and cfg.time_budget_minutes > 0
+def test_the_shipped_recipe_resumes_from_its_committed_start_and_reproduces_the_shipped_architecture():
+    root = Path(__file__).resolve().parents[2]
+    cfg = TrainConfig.load(root / "configs" / "matrack_edge.toml")
+    assert cfg.resume_from == "checkpoints/matrack_edge_start.pt" and cfg.time_budget_minutes > 0
+    assert cfg.distill is not None and cfg.distill.teachers == ("checkpoints/matrack_edge_teacher.pt",)
+    built = get_config(cfg.model).replace(**cfg.model_overrides).to_dict()
+    for name in ("matrack_edge_start.pt", "matrack_edge.pt"):  # where the stage starts, and what it gave
+        want = torch.load(root / "checkpoints" / name, map_location="cpu", weights_only=True)["config"]
+        assert {k: v for k, v in built.items() if k != "name"} == {k: v for k, v in want.items() if k != "name"}, name
 
 
 def test_compact_of_a_finished_run_resumes_with_more_stage1_steps(tmp_path):
@@ -665,7 +671,7 @@ def test_jitter_config_rejects_out_of_range_values(field, value):
     (0.0, 0.0, False),
     (0.3, 0.0, True),      # scale only: the target's drawn size changes from sample to sample
     (0.0, 0.5, True),      # centre only
-    (0.13, 0.25, True),    # rule 41's setting
+    (0.13, 0.25, True),    # the shipped recipe's setting
 ])
 def test_dynamic_template_jitter_moves_only_the_dynamic_crop(dynamic_scale, dynamic_center, dynamic_moves):
     import numpy as np
@@ -737,10 +743,10 @@ def test_compact_with_fewer_blocks_keeps_a_prefix_and_fine_tunes(tmp_path, depth
     assert [r["step"] for r in read_log(tmp_path / "b")] == [5, 6]
 
 
-@pytest.mark.parametrize("checkpoint", ["checkpoints/edge_d2n112sd10_s40.pt", "checkpoints/edge_d2n.pt"])
+@pytest.mark.parametrize("checkpoint", ["checkpoints/matrack_edge.pt", "checkpoints/matrack_edge_teacher.pt"])
 def test_the_gpu_training_script_writes_a_valid_config(checkpoint):
-    """models/gpu_train.sh has never run on a GPU here: its TOML must at least parse and validate, and the
-    model it builds must be the checkpoint's architecture and crop rule (the shipped one and the one before)."""
+    """training/gpu_train.sh has not run on a GPU here: its TOML must at least parse and validate, and the
+    model it builds must be the checkpoint's architecture and crop rule (the shipped one and its teacher)."""
     import re
     import subprocess
     import sys
@@ -749,8 +755,8 @@ def test_the_gpu_training_script_writes_a_valid_config(checkpoint):
     from matrack_rt.config import get_config
 
     root = Path(__file__).resolve().parents[2]
-    script = (root / "models" / "gpu_train.sh").read_text()
-    assert 'ckpt="${CKPT:-checkpoints/edge_d2n112sd10_s40.pt}"' in script  # the shipped model's compact
+    script = (root / "training" / "gpu_train.sh").read_text()
+    assert 'ckpt="${CKPT:-checkpoints/matrack_edge.pt}"' in script  # the shipped model's compact
     ckpt = str(root / checkpoint)
     snippet = re.search(r'overrides=\$\(python -c "\n(.*?)"\)\n', script, re.S).group(1).replace("$ckpt", ckpt)
     overrides = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, check=True).stdout.strip()

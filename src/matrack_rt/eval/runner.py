@@ -174,8 +174,7 @@ def paired_against(table: dict[str, dict], reference: str, replicates: dict[str,
     """Every other tracker of ``table`` against ``reference``, per-sequence AUC paired
     (:func:`~matrack_rt.eval.metrics.paired_auc_difference`). ``replicates`` maps a name to trackers that
     are runs of one training recipe with other seeds: that name is paired too, with each sequence's AUC
-    the mean over its runs (one recipe's read; two runs of one recipe differed by up to 2 points a set,
-    ship_rule_session40.txt rule 34)."""
+    the mean over its runs (one recipe's read: two runs of one recipe differed by up to 2 points a set)."""
     if reference not in table:
         raise DatasetError(f"--against {reference!r}: no such tracker in these results; they hold {sorted(table)}")
     auc = {n: {s["name"]: s["auc"] for s in t["per_sequence"]} for n, t in table.items()}

@@ -31,7 +31,7 @@ class TrackerSpec:
     engine: str = "onnxruntime"  # matrack only: one of backends.ENGINES
 
     def __post_init__(self) -> None:
-        from ..backends import ENGINES
+        from ..loader import ENGINES
 
         if self.kind not in TRACKER_KINDS:
             raise ConfigError(f"unknown tracker {self.kind!r}; expected one of {TRACKER_KINDS}")
@@ -53,10 +53,10 @@ class TrackerSpec:
 
     def build(self):
         if self.kind == "matrack":
-            from ..backends import engine_model
+            from ..loader import load_model
             from ..tracker import Tracker
 
-            return Tracker(engine_model(self.engine, self.model, self.threads))
+            return Tracker(load_model(self.engine, self.model, self.threads))
         if self.kind == "static":
             return FirstBoxTracker()
         return OpenCVTracker(self)

@@ -4,8 +4,8 @@ One trial: a synthetic scene without look-alikes or occluders, the target placed
 tracked for a few frames, then moved off the canvas. What users of ``ok`` rely on: it turns False within
 a few frames once the target is gone, stays False, and the box stays where the target was instead of
 jumping to clutter. ``tests/test_packaging.py`` asserts it on one scene for the shipped model;
-``benchmarks/vanish_probe.py`` runs it over many scenes for a candidate before it ships (session 19's
-stage passed every AUC rule and failed this).
+``selection/vanish_probe.py`` runs it over many scenes for a candidate before it ships (a candidate can
+pass every AUC criterion and fail this).
 """
 
 from __future__ import annotations

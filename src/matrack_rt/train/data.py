@@ -28,7 +28,7 @@ class JitterConfig:
     search_center: float = 3.0
     template_scale: float = 0.0
     template_center: float = 0.0
-    # ours (session 43, rule 41): the dynamic template's own jitter. At run time it is cropped on the tracker's
+    # ours: the dynamic template's own jitter. At run time it is cropped on the tracker's
     # box, whose error on validation frames with IoU > 0.5 is a log-size std of ~0.13 and a centre offset of
     # ~0.25 target sides (uniform width); the static template comes from the user's box. None: as the static one.
     dynamic_template_scale: float | None = None
@@ -37,7 +37,7 @@ class JitterConfig:
     blur_probability: float = 0.1
     color_jitter: float = 0.2  # per-crop brightness/contrast/channel-gain jitter amplitude
     negative_probability: float = 0.0  # search crop away from the target (NTC stage)
-    # ours (session 18): with this probability the search region is widened by U(1, wide_max_scale), its
+    # ours: with this probability the search region is widened by U(1, wide_max_scale), its
     # floor and centre jitter with it, as the tracker widens it for a lost target (LostSearch). Measured
     # before it: at 3x the shipped model found a visible target in 6% of regions (75% at 1x, 47% at 2x).
     wide_probability: float = 0.0
@@ -82,7 +82,7 @@ def _safe_box(box: np.ndarray, frame: np.ndarray) -> np.ndarray:
     return np.array([w / 4, h / 4, w / 8, h / 8])
 
 
-# A tracked crop (ours, session 40) is centred on the target's box a frame or a few earlier, as the tracker
+# A tracked crop (ours) is centred on the target's box a frame or a few earlier, as the tracker
 # centres its region on the last box, so the target sits where its own motion put it and the background
 # around its last place is what the region shows. Only the tracker's own box error is added: scale and
 # centre jitter much smaller than OSTrack's (0.25, 3), whose offsets (up to 1.5 target sides) are

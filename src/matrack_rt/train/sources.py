@@ -48,7 +48,7 @@ def place_look_alike_beside(scene: Scene, rng: np.random.Generator, near: tuple[
     away (centre to centre), drifting with it.
 
     Hard negatives for the tracker's discrimination: the synthetic night failures are gradual walks onto
-    a look-alike beside the target while the score stays high (model card, session 8). Uniformly placed
+    a look-alike beside the target while the score stays high. Uniformly placed
     distractors rarely fall inside the search region next to the target, so the model seldom has to tell
     the two apart.
     """
@@ -68,7 +68,7 @@ class SyntheticSource:
     ``look_alike_near`` target sides away (centre to centre; below 1 the two overlap). With
     ``decoy_probability`` the search view names one of the scene's decoys (:meth:`Scene.decoy_centres`:
     a look-alike, or the background patch a camouflaged target's texture came from), so that a
-    target-absent crop is centred on it: DaSiamRPN's distractor-aware hard negatives (ours, session 23:
+    target-absent crop is centred on it: DaSiamRPN's distractor-aware hard negatives (ours:
     the held-out failures are walks onto such decoys at scores of 0.8-0.94, and random-place negatives
     seldom show one). With ``tracked_probability`` the search view also carries the target's box one frame
     before it (:func:`with_previous_box`; None while the target was hidden then)."""

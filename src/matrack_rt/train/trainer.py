@@ -67,7 +67,7 @@ class DistillConfig:
     """A frozen teacher's predictions as further stage-1 targets (ours; README deviation 30).
 
     ``teacher`` is a matrack-rt checkpoint whose model takes the same crops as the trained one (template and
-    search size and factor), or a list of such checkpoints (ours, ship_rule_session41.txt rule 38): an
+    search size and factor), or a list of such checkpoints (ours): an
     ensemble whose score logits, size and offset maps are averaged, e.g. runs of one recipe with other seeds,
     so the student is pulled towards what they agree on rather than one run's own failures. ``score_weight``
     weighs the KL of the score-map softmaxes at ``temperature``
@@ -117,7 +117,7 @@ class TeacherEnsemble(nn.Module):
 
 class PaddedTeacher(nn.Module):
     """A teacher whose search crop is wider than the student's by whole score cells at the same pixels per target
-    side (ours, ship_rule_session42.txt rule 39: the shipped 128 px model, 4 sides, for the 112 px line's 3.5).
+    side (ours: e.g. a 128 px model at 4 target sides teaching a 112 px one at 3.5).
 
     Centred crops of the two sizes put their cells half a cell apart (8 x 8 against 7 x 7 at stride 16). The
     teacher is given the student's own crop, zero-padded (the value a crop past the frame's edge has) by
@@ -216,15 +216,15 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 100
     # Every N stage-1 steps (0: never) a compact copy of the weights, snap_<step>.pt, is kept beside last.pt, so
-    # the tail of a run can be averaged (``--average``; SWA, session 38's rule 24) without a watcher on last.pt.
+    # the tail of a run can be averaged (``--average``; SWA) without a watcher on last.pt.
     snapshot_every: int = 0
     # Tail averaging in the run itself (SWA; 0: off): stage 1's result, which the NTC stage trains on and final.pt
     # holds, is the uniform average of this run's snapshots at steps >= N and of its end point (kept as
-    # snap_<steps>.pt too), what `--average` of those files gives by hand (session 38's swa6).
+    # snap_<steps>.pt too), what `--average` of those files gives by hand.
     tail_average_from: int = 0
     # Cyclic rate for the tail average (0: off): in every cycle of lr_cycle_steps (absolute step multiples, as
     # the snapshots) the last lr_cycle_low_steps run at lr * lr_drop_factor, so with snapshot_every equal to the
-    # cycle each averaged point ends in a low-rate tail (Izmailov et al.'s cyclical SWA; session 38's rule 26).
+    # cycle each averaged point ends in a low-rate tail (Izmailov et al.'s cyclical SWA).
     lr_cycle_steps: int = 0
     lr_cycle_low_steps: int = 0
     log_every: int = 10
@@ -234,7 +234,7 @@ class TrainConfig:
     # Presence term (ours): BCE on the score logit that the runtime thresholds, 1 at the true centre cell of
     # a visible target, 0 at the highest cell of a crop without it. The paper's softmax CE over positions is
     # blind to a constant added to every logit, so without this term nothing trains the sigmoid score's
-    # level that the lost-target threshold reads (session 17: on synthetic sequences whose target leaves the
+    # level that the lost-target threshold reads (measured: on synthetic sequences whose target leaves the
     # view, the tracker stayed "ok" on background and look-alikes while the target was out).
     presence_weight: float = 0.0
     init_from: str = ""  # a timm/MAE/OSTrack/OTETrack ViT checkpoint
@@ -568,7 +568,7 @@ def _should_stop(deadline: float, stop: StopRequest, world: int, device: torch.d
 
 
 # CPU flags with native bf16 matmuls (oneDNN's AMX and AVX512-BF16 kernels). Without them bf16 autocast is
-# emulated: on an AVX2 host (AMD EPYC, session 19) a 1024^2 bf16 matmul ran 60x slower than fp32 and a training
+# emulated: on an AVX2 host (AMD EPYC) a 1024^2 bf16 matmul ran 60x slower than fp32 and a training
 # step took 27.7 s (beside data generation) against 2.1 s in fp32; on the AMX host bf16 was the faster setting.
 NATIVE_BF16_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 
