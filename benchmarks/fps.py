@@ -376,6 +376,64 @@ def side_by_side(calls: dict, n: int, rounds: int, settle_s: float = 0.0) -> dic
     return {k: {"fps": n / spent[k], "round_fps": per_round[k]} for k in names}
 
 
+def bench_targets(counts: list[int], frames: list[np.ndarray], box, n: int, rounds: int, settle_s: float = 0.0,
+                  model_path: Path | None = None, batched_path: Path | None = None) -> list[dict]:
+    """N targets per frame, three ways, taking turns frame by frame (:func:`side_by_side`): one MultiTracker
+    (one batched graph-1 call), N ``Tracker``s sharing one loaded model, and N ``Tracker()`` as a user writes
+    them. The targets are the clip's box and N - 1 boxes of its size spread over the frame (the evaluation's
+    ``companion_boxes``); each call tracks one frame for every target, so ``fps`` is frames a second."""
+    from matrack_rt import MultiTracker
+    from matrack_rt.eval.trackers import companion_boxes
+    from matrack_rt.loader import default_model_path as shipped
+
+    single = onnx_model(model_path or shipped())
+    batched = onnx_model(batched_path or shipped(batched=True))
+    rows = []
+    for count in counts:
+        boxes = [np.array(box, np.float64)] + companion_boxes(box, frames[0].shape[:2], count - 1)
+        multi = MultiTracker(batched)
+        for b in boxes:
+            multi.add(frames[0], b)
+        contenders = {"multi": multi, "separate": [Tracker(single) for _ in boxes],
+                      "default": [Tracker() for _ in boxes] if model_path is None else None}
+        contenders = {k: v for k, v in contenders.items() if v is not None}
+        for name in ("separate", "default"):
+            for t, b in zip(contenders.get(name, ()), boxes):
+                t.init(frames[0], b)
+
+        def stepper(contender):
+            index = [0]
+
+            def step():
+                index[0] = index[0] % (len(frames) - 1) + 1
+                if isinstance(contender, list):
+                    for t in contender:
+                        t.track(frames[index[0]])
+                else:
+                    contender.track(frames[index[0]])
+            return step
+
+        calls = {k: stepper(v) for k, v in contenders.items()}
+        for call in calls.values():  # warm-up, untimed
+            for _ in range(3):
+                call()
+        timed = side_by_side(calls, n, rounds, settle_s)
+        row = {"targets": count, "threads": single.intra_op_threads,
+               **{f"{k}_frame_ms": 1000 / v["fps"] for k, v in timed.items()},
+               **{f"{k}_targets_per_s": count * v["fps"] for k, v in timed.items()},
+               "multi_vs_separate_by_round": round_ratio(timed["multi"], timed["separate"]),
+               "round_fps": {k: v["round_fps"] for k, v in timed.items()}}
+        if "default" in timed:
+            row["default_vs_separate_by_round"] = round_ratio(timed["default"], timed["separate"])
+        rows.append(row)
+        ratio = row["multi_vs_separate_by_round"]
+        print(f"  {count:>2} targets: MultiTracker {row['multi_targets_per_s']:.0f} targets/s, {count} Trackers sharing "
+              f"one model {row['separate_targets_per_s']:.0f}"
+              + (f", {count} x Tracker() {row['default_targets_per_s']:.0f}" if "default" in timed else "")
+              + f" | MultiTracker {ratio['median']:.2f}x by round ({ratio.get('verdict', '')})")
+    return rows
+
+
 def bench_configs(names: list[str], threads: int, frames: int, rounds: int = 10, settle_s: float = 0.2) -> list[dict]:
     import torch
 
@@ -592,6 +650,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config-frames", type=int, default=50)
     ap.add_argument("--config-rounds", type=int, default=10,
                     help="turns onnxruntime and torch take per configuration (base: at least one frame each)")
+    ap.add_argument("--targets", help="also time N targets a frame for these N (e.g. 1,2,4,8,16): one MultiTracker "
+                    "against N Trackers sharing one model and N Tracker(), taking turns")
+    ap.add_argument("--targets-frames", type=int, default=200, help="frames per contender and N in the targets table")
+    ap.add_argument("--batch-model", type=Path, help="the MultiTracker's graph 1 in the targets table (default: the "
+                    "shipped batch-axis export, models/matrack_edge_batch.int8.onnx)")
     ap.add_argument("--drift-sequences", type=int, default=0, help="AUC of each variant on K held-out synthetic sequences")
     ap.add_argument("--ablations", action="store_true", help="also measure the alternatives the runtime rejected")
     ap.add_argument("--raw-graphs", help="comma-separated [label=]path of graph-1 files to time alone beside the "
@@ -603,6 +666,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--settle-ms must be >= 0, got {args.settle_ms}")
     if args.rounds < 1 or args.frames < 1:
         ap.error(f"--rounds and --frames must be at least 1, got {args.rounds} and {args.frames}")
+    try:
+        target_counts = [int(v) for v in args.targets.split(",")] if args.targets else []
+    except ValueError:
+        ap.error(f"--targets must be comma-separated counts, got {args.targets!r}")
+    if any(c < 1 for c in target_counts) or (target_counts and args.targets_frames < args.rounds):
+        ap.error("--targets counts must be >= 1 and --targets-frames at least --rounds")
     if args.configs and (args.config_rounds < 1 or args.config_frames < 1):
         ap.error(f"--config-rounds and --config-frames must be at least 1, got {args.config_rounds} and {args.config_frames}")
     for name in args.configs.split(",") if args.configs else ():
@@ -639,7 +708,8 @@ def main(argv: list[str] | None = None) -> int:
     runs = dict(variants)
     if args.baseline_model:
         runs.update(variants_of(args.baseline_model, "base:"))
-    report = {"machine": machine(), "model": str(model), "source": source, "frames": args.frames,
+    report = {"command": " ".join(["python", "benchmarks/fps.py", *(sys.argv[1:] if argv is None else argv)]),
+              "machine": machine(), "model": str(model), "source": source, "frames": args.frames,
               "warmup": args.warmup, "results": [], "torch": [], "peer": None, "configs": [], "ratios": {}}
     print(f"{report['machine']['cpu']} | {report['machine']['cores']} cores | "
           f"{' '.join(report['machine']['isa']) or 'no listed ISA flags'} | onnxruntime {ort.__version__}")
@@ -782,6 +852,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"configurations ({nmax} threads, graph 1 only, random weights):")
         report["configs"] = bench_configs(args.configs.split(","), nmax, args.config_frames, args.config_rounds,
                                            args.settle_ms / 1000)
+    if target_counts:
+        print(f"targets per frame ({args.targets_frames} frames each, {args.rounds} rounds):")
+        report["targets"] = bench_targets(target_counts, frames, box, args.targets_frames, args.rounds,
+                                          args.settle_ms / 1000, args.model, args.batch_model)
     if args.ablations:
         report["ablations"] = ablations(model, frames, box, max([t for t in threads if t] or [1]), args.frames)
         print("ablations: " + ", ".join(f"{k} {v:.2f}" for k, v in report["ablations"].items()))

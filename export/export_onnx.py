@@ -2,7 +2,7 @@
 """Export a MATrack model into the runtime's two ONNX graphs.
 
     python export/export_onnx.py --config NAME (--checkpoint PATH | --random-init --seed N) --out DIR
-                                 [--name FILE_STEM] [--opset 17] [--save-checkpoint] [--lost-threshold T]
+                                 [--name FILE_STEM] [--opset 17] [--batch 1|dynamic] [--save-checkpoint] [--lost-threshold T]
                                  [--lost-search GROWTH,MAX_SCALE,DELAY]
                                  [--update-band LOW,HIGH] [--window-power G] [--motion-lead L]
 
@@ -23,7 +23,7 @@ def main(argv: list[str] | None = None) -> int:
     from matrack_rt.config import CONFIGS
     from matrack_rt.errors import ConfigError
     from matrack_rt.model import build_model, load_checkpoint, save_checkpoint
-    from matrack_rt.model.export import DEFAULT_OPSET, export_graphs, set_metadata
+    from matrack_rt.model.export import BATCHES, DEFAULT_OPSET, export_graphs, set_metadata
     from matrack_rt.session import LostSearch, check_runtime_setting
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -35,6 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--name", help="file stem (default matrack_<config>)")
     ap.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset, 17..20")
+    ap.add_argument("--batch", choices=BATCHES, default="1",
+                    help="graphs' batch axis: 1, or dynamic (MultiTracker runs every target in one call)")
     ap.add_argument("--save-checkpoint", action="store_true", help="also write the checkpoint exported from")
     ap.add_argument("--lost-threshold", type=float, help="recommended lost-target score threshold to store")
     ap.add_argument("--lost-search", help="recommended lost-target search to store: "
@@ -79,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:
             ap.error(f"--lost-search: {exc}")
     stem = args.name or f"matrack_{model.config.name}"
-    g1, g2 = export_graphs(model, args.out / f"{stem}.onnx", opset=args.opset)
+    g1, g2 = export_graphs(model, args.out / f"{stem}.onnx", opset=args.opset, batch=args.batch)
     if extra:
         for path in (g1, g2):
             proto = onnx.load(str(path))

@@ -79,3 +79,21 @@ def edge_export(tmp_path_factory):
     model = well_conditioned(build_model("edge", seed=11).eval())
     g1, _ = export_graphs(model, tmp_path_factory.mktemp("edge") / "edge.onnx")
     return model, g1
+
+
+@pytest.fixture(scope="session")
+def micro_batch_export(tmp_path_factory):
+    """The micro model of ``micro_export`` exported with a batch axis (MultiTracker's graphs), and its int8 variant."""
+    pytest.importorskip("torch")
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from matrack_rt.model import build_model
+    from matrack_rt.model.export import export_graphs
+
+    model = well_conditioned(build_model(MICRO, seed=3).eval())
+    g1, _ = export_graphs(model, tmp_path_factory.mktemp("micro_batch") / "micro_batch.onnx", batch="dynamic")
+    quantize = Path(__file__).resolve().parents[1] / "export" / "quantize.py"
+    subprocess.run([sys.executable, str(quantize), str(g1), "--int8-dynamic"], check=True, capture_output=True)
+    return model, g1

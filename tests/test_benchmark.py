@@ -795,3 +795,30 @@ def test_fps_configuration_rows_time_both_engines_in_turns():
     assert ratio["rounds"] == 3 and ratio["min"] <= ratio["median"] <= ratio["max"]
     assert row["matmul_peak_gflops"] == max(row["matmul_peak_readings"]) > 0
     assert row["ort_fraction_of_peak"] == pytest.approx(row["gflops"] * row["ort_fps"] / row["matmul_peak_gflops"])
+
+
+def test_fps_targets_table_times_the_multitracker_against_separate_trackers(micro_export, micro_batch_export, tmp_path):
+    out = tmp_path / "fps.json"
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), "--model", str(micro_export[1]),
+                        "--batch-model", str(micro_batch_export[1]), "--frames", "8", "--warmup", "2", "--threads",
+                        "1", "--no-torch", "--rounds", "4", "--targets", "1,3", "--targets-frames", "8",
+                        "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = json.loads(out.read_text())["targets"]
+    assert [row["targets"] for row in rows] == [1, 3]
+    for row in rows:
+        assert len(row["round_fps"]["multi"]) == len(row["round_fps"]["separate"]) == 4  # taking turns, 4 rounds
+        assert "default" not in row["round_fps"]  # Tracker() loads the shipped model, not --model: not compared
+        assert row["multi_targets_per_s"] == pytest.approx(row["targets"] * 1000 / row["multi_frame_ms"])
+        assert row["multi_vs_separate_by_round"]["rounds"] == 4
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--targets", "0,2"], "--targets counts must be >= 1"),
+    (["--targets", "two"], "--targets must be comma-separated counts"),
+    (["--targets", "2", "--targets-frames", "2", "--rounds", "5"], "at least --rounds"),
+])
+def test_fps_refuses_bad_target_counts(args, message):
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fps.py"), *args], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and message in r.stderr

@@ -52,6 +52,38 @@ def test_track_video_file(clip_folder, micro_export, tmp_path):
     assert len((tmp_path / "b.txt").read_text().splitlines()) == 12
 
 
+def test_track_several_boxes_writes_mot_rows_and_a_video_with_ids(clip_folder, micro_batch_export, tmp_path, capsys):
+    folder, seq = clip_folder
+    boxes = [",".join(f"{v:.1f}" for v in seq.boxes[0]), "10,10,20,16", "100,70,24,20"]
+    args = ["track", str(folder), "--model", str(micro_batch_export[1]), "--out", str(tmp_path / "t.csv"),
+            "--video", str(tmp_path / "v.mp4"), "--quiet"]
+    assert main(args[:2] + [a for b in boxes for a in ("--box", b)] + args[2:]) == 0
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    assert lines[0] == "frame,id,x,y,w,h,score,ok" and len(lines) == 1 + 12 * 3  # a row per target and frame
+    rows = [line.split(",") for line in lines[1:]]
+    assert [(int(r[0]), int(r[1])) for r in rows] == [(f, i) for f in range(1, 13) for i in (1, 2, 3)]
+    first = {int(r[1]): [float(v) for v in r[2:6]] for r in rows[:3]}
+    np.testing.assert_allclose(first[2], [10, 10, 20, 16])  # the init frame writes the boxes as given
+    assert all(r[7] in ("0", "1") for r in rows) and all(0 <= float(r[6]) <= 1 for r in rows)
+    assert int(cv2.VideoCapture(str(tmp_path / "v.mp4")).get(cv2.CAP_PROP_FRAME_COUNT)) == 12
+    printed = capsys.readouterr().out
+    assert "tracked 11 of 12 frames" in printed and "3 targets" in printed
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--box", "1,2,3,4", "--box", "5,6,7,8", "--mavlink", "udpout:127.0.0.1:14550"], "tracks one target"),
+    (["--box", "1,2,3,4", "--box", "5,6,7,8", "--model", "{fixed}"], "batch axis"),
+    (["--box", "1,2,3,4", "--box", "500,6,7,8", "--model", "{batched}"], "outside"),
+])
+def test_several_boxes_refuse_what_cannot_work(clip_folder, micro_export, micro_batch_export, tmp_path, args, message,
+                                               capsys):
+    folder, _ = clip_folder
+    out = tmp_path / "t.csv"
+    args = [a.replace("{fixed}", str(micro_export[1])).replace("{batched}", str(micro_batch_export[1])) for a in args]
+    assert main(["track", str(folder), *args, "--out", str(out), "--quiet"]) == 2
+    assert message in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

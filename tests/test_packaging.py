@@ -45,8 +45,8 @@ def test_wheel_carries_the_runtime_and_the_model_files_only(tmp_path):
     (wheel,) = tmp_path.glob("matrack_rt-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     models = sorted(n for n in names if n.startswith("matrack_rt/_models/"))
-    assert models == [f"matrack_rt/_models/matrack_edge{s}" for s in
-                      (".engines.json", ".int8.onnx", ".ntc.onnx", ".onnx")]  # one NTC file for both variants
+    assert models == [f"matrack_rt/_models/matrack_edge{s}" for s in  # one NTC file for both variants of each export
+                      (".engines.json", ".int8.onnx", ".ntc.onnx", ".onnx", "_batch.int8.onnx", "_batch.ntc.onnx")]
     package = [n for n in names if n.startswith("matrack_rt/") and not n.startswith("matrack_rt/_models/")]
     assert package and all(n.endswith((".py", "py.typed")) for n in package), package
     assert not [n for n in names if not n.startswith(("matrack_rt/", "matrack_rt-"))]
@@ -126,18 +126,24 @@ def test_shipped_model_reports_a_lost_target_and_holds_the_box():
     assert trial.passed, trial
 
 
-def test_the_shipped_files_are_the_export_of_the_committed_checkpoint(tmp_path):
+@pytest.mark.parametrize("batch, stem, shipped", [
+    ("1", "matrack_edge", ("matrack_edge.onnx", "matrack_edge.ntc.onnx", "matrack_edge.int8.onnx")),
+    ("dynamic", "matrack_edge_batch", ("matrack_edge_batch.ntc.onnx", "matrack_edge_batch.int8.onnx")),
+])
+def test_the_shipped_files_are_the_export_of_the_committed_checkpoint(tmp_path, batch, stem, shipped):
     """training/build_default.sh's export commands turn checkpoints/matrack_edge.pt into models/ byte for byte,
-    so the committed checkpoint is the shipped model and its recipe reproduces the files."""
+    so the committed checkpoint is the shipped model and its recipe reproduces the files (the batch-axis export
+    too, whose fp32 graph 1 is not shipped)."""
     pytest.importorskip("torch")
     settings = ["--lost-threshold", "0.1", "--lost-search", "1.5,3,10", "--motion-lead", "0.5", "--update-band", "0.3,0.8"]
     script = (ROOT / "training" / "build_default.sh").read_text()
     assert " ".join(settings[:6]) in script and " ".join(settings[6:]) in script  # the same settings as the script
+    assert f"--name {stem}" in script
     for cmd in (["export/export_onnx.py", "--checkpoint", str(ROOT / "checkpoints" / "matrack_edge.pt"),
-                 "--out", str(tmp_path), "--name", "matrack_edge", *settings],
-                ["export/quantize.py", str(tmp_path / "matrack_edge.onnx"), "--int8-dynamic"]):
+                 "--out", str(tmp_path), "--name", stem, "--batch", batch, *settings],
+                ["export/quantize.py", str(tmp_path / f"{stem}.onnx"), "--int8-dynamic"]):
         r = subprocess.run([sys.executable, str(ROOT / cmd[0]), *cmd[1:]], capture_output=True, text=True, cwd=ROOT)
         assert r.returncode == 0, r.stderr[-2000:]
-    for name in ("matrack_edge.onnx", "matrack_edge.ntc.onnx", "matrack_edge.int8.onnx"):
+    for name in shipped:
         assert (tmp_path / name).read_bytes() == (ROOT / "models" / name).read_bytes(), name
-    assert not (tmp_path / "matrack_edge.int8.ntc.onnx").exists()  # the variant shares the fp32 graph's NTC
+    assert not (tmp_path / f"{stem}.int8.ntc.onnx").exists()  # the variant shares the fp32 graph's NTC

@@ -24,9 +24,15 @@ mkdir -p runs/rebuilt
 python export/export_onnx.py --checkpoint runs/matrack_edge.pt --out runs/rebuilt --name matrack_edge \
   --lost-threshold 0.1 --lost-search 1.5,3,10 --motion-lead 0.5 --update-band 0.3,0.8
 python export/quantize.py runs/rebuilt/matrack_edge.onnx --int8-dynamic
+# the same weights with a batch axis, for MultiTracker (its int8 graph 1 and NTC ship; the batch-1 files stay the
+# default: they run faster at batch 1)
+python export/export_onnx.py --checkpoint runs/matrack_edge.pt --out runs/rebuilt --name matrack_edge_batch --batch dynamic \
+  --lost-threshold 0.1 --lost-search 1.5,3,10 --motion-lead 0.5 --update-band 0.3,0.8
+python export/quantize.py runs/rebuilt/matrack_edge_batch.onnx --int8-dynamic
 
 # 3. judge it against the shipped files and NanoTrack v2 (selection/README.md), then, if it ships:
-#    cp runs/rebuilt/matrack_edge{,.ntc,.int8}.onnx models/ && cp runs/matrack_edge.pt checkpoints/matrack_edge.pt
+#    cp runs/rebuilt/matrack_edge{,.ntc,.int8}.onnx runs/rebuilt/matrack_edge_batch{.ntc,.int8}.onnx models/
+#    cp runs/matrack_edge.pt checkpoints/matrack_edge.pt
 # 4. engine checks (read by `matrack-rt calibrate --engines`), accuracy and speed for the README
 #    python benchmarks/engine_drift.py models/matrack_edge.onnx --engines openvino-f32 --restarts 5
 #    bash benchmarks/accuracy.sh

@@ -62,12 +62,18 @@ def cmd_track(args) -> int:
     from .tracker import Tracker
     from .video import SourceError, open_source
 
-    if args.box is None and not args.mavlink:
+    boxes = args.box or []
+    if not boxes and not args.mavlink:
         raise MATrackErrorCLI("--box x,y,w,h is required (optional only with --mavlink, where the ground "
                               "station starts tracking)")
+    if len(boxes) > 1 and args.mavlink:
+        raise MATrackErrorCLI("ground-station mode tracks one target (the MAVLink camera protocol has one): "
+                              "give one --box or none")
     out = Path(args.out) if args.out else None
     if out is not None:  # refuse an unwritable output before opening streams or models
         check_writable(out)
+    if len(boxes) > 1:
+        return _track_many(args, boxes, out)
     tracker = Tracker(load_model(args.engine, args.model, args.threads))
     try:
         src = open_source(args.source, True if args.live else None, reconnect_attempts=args.reconnect)
@@ -80,13 +86,35 @@ def cmd_track(args) -> int:
         link = CameraTrackingLink(args.mavlink, system_id=args.mavlink_system, point_size=args.point_size,
                                   silence_timeout_s=args.mavlink_timeout)
     try:  # run_track turns output and source failures into exit codes
-        summary = run_track(tracker, src, args.box, out, Path(args.video) if args.video else None,
+        summary = run_track(tracker, src, boxes[0] if boxes else None, out, Path(args.video) if args.video else None,
                             not args.quiet, link, args.max_frames)
     finally:
         if link is not None:
             link.close()
     print(summary.line() + f" | {engine_label(tracker.model)}" + (f"; boxes in {out}" if out else "")
           + (f"; video in {args.video}" if args.video else ""))
+    return int(summary.exit_code)
+
+
+def _track_many(args, boxes, out) -> int:
+    """``track`` with several ``--box``: one MultiTracker, MOTChallenge-style rows."""
+    from .backends import engine_label
+    from .loader import default_model_path, load_model
+    from .multi import MultiTracker
+    from .track_loop import run_track_many
+    from .video import SourceError, open_source
+
+    if args.engine not in (None, "onnxruntime"):
+        raise MATrackErrorCLI(f"several --box run on onnxruntime only (a batched graph), not {args.engine}")
+    multi = MultiTracker(load_model("onnxruntime", args.model or default_model_path(batched=True), args.threads))
+    try:
+        src = open_source(args.source, True if args.live else None, reconnect_attempts=args.reconnect)
+    except SourceError as exc:
+        raise MATrackErrorCLI(str(exc)) from exc
+    summary = run_track_many(multi, src, boxes, out, Path(args.video) if args.video else None, not args.quiet,
+                             args.max_frames)
+    print(summary.line() + f" | {len(boxes)} targets | {engine_label(multi.model)}"
+          + (f"; rows in {out}" if out else "") + (f"; video in {args.video}" if args.video else ""))
     return int(summary.exit_code)
 
 
@@ -104,7 +132,7 @@ def cmd_eval(args) -> int:
     from .eval.runner import format_table, report, run_dataset
     from .eval.trackers import TrackerSpec
 
-    spec = TrackerSpec(args.tracker, args.model, args.name, engine=args.engine)
+    spec = TrackerSpec(args.tracker, args.model, args.name, engine=args.engine, companions=args.companions)
     out = run_dataset(spec, args.dataset, args.root, args.results, args.sequences, args.workers, not args.quiet,
                       args.restarts)
     table = report(args.results, args.dataset, args.root, args.sequences, [out.name], args.restarts)
@@ -276,9 +304,13 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="exit codes: 0 ok, 2 bad input, 3 output not writable, 4 source stopped, "
                               "5 damaged frames skipped, 6 MAVLink link lost, 130 interrupted")
     p.add_argument("source", help="video file, image folder, camera index or stream URL (rtsp://, http://, udp://...)")
-    p.add_argument("--box", type=_parse_box, help="x,y,w,h of the target in the first frame")
-    p.add_argument("--model", help="graph-1 .onnx (default: the shipped model)")
-    p.add_argument("--out", help="write one x,y,w,h line per frame here (0,0,0,0 while not tracking)")
+    p.add_argument("--box", type=_parse_box, action="append",
+                   help="x,y,w,h of a target in the first frame; repeat it to track several (one batched graph call "
+                        "per frame, MOTChallenge-style --out rows frame,id,x,y,w,h,score,ok)")
+    p.add_argument("--model", help="graph-1 .onnx (default: the shipped model; with several --box its batch-axis "
+                                   "export, models/matrack_edge_batch.int8.onnx)")
+    p.add_argument("--out", help="write one x,y,w,h line per frame here (0,0,0,0 while not tracking); with several "
+                                 "--box a CSV of frame,id,x,y,w,h,score,ok rows")
     p.add_argument("--video", help="write an annotated video here (.mp4)")
     p.add_argument("--threads", type=int, default=None, help="graph-1 onnxruntime threads (default: calibration, the model's recommendation, else the physical cores; 0 = onnxruntime's own count)")
     p.add_argument("--live", action="store_true", help="latest-frame policy for any source (default for URLs and cameras)")
@@ -310,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restarts", type=_positive_int, default=1,
                    help="run each sequence this many times from later start frames (temporal robustness, "
                         "a steadier read than one run; 1 = OPE)")
+    p.add_argument("--companions", type=int, default=0,
+                   help="matrack: track each target in a MultiTracker beside this many other boxes of its size "
+                        "(needs a --model with a batch axis, e.g. models/matrack_edge_batch.int8.onnx)")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("report", help="score result files (ours and others') for a dataset")

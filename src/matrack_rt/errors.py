@@ -47,3 +47,7 @@ class DatasetError(MATrackError, ValueError):
 
 class WeightsError(MATrackError, OSError):
     """A pretrained weights file that is missing, unreadable or not the expected one (sha256)."""
+
+
+class UnknownTargetError(MATrackError, KeyError):
+    """A target id that a MultiTracker does not track (never added, or removed)."""

@@ -111,15 +111,16 @@ def scan_centres(width: int, height: int, side: float, overlap: float = 0.25) ->
     return [(x, y) for y in axis(height) for x in axis(width)]
 
 
-def crop(frame: np.ndarray, info: CropInfo, border_value: int = 0) -> np.ndarray:
+def crop(frame: np.ndarray, info: CropInfo, border_value: int = 0, out: np.ndarray | None = None) -> np.ndarray:
     """Crop + pad + resize in one ``cv2.warpAffine`` (pixel-centre convention of ``cv2.resize``).
 
-    Pixels outside the frame are ``border_value`` (OSTrack pads with zeros)."""
+    Pixels outside the frame are ``border_value`` (OSTrack pads with zeros). ``out``: a contiguous
+    (out_size, out_size, 3) uint8 array to write into (a row of a batch buffer), returned."""
     s = info.scale
     # dst pixel centre (j + 0.5) = s * (src centre (i + 0.5) - x0)
     m = np.array([[s, 0.0, s * (0.5 - info.x0) - 0.5], [0.0, s, s * (0.5 - info.y0) - 0.5]], np.float64)
     return cv2.warpAffine(
-        frame, m, (info.out_size, info.out_size), flags=cv2.INTER_LINEAR,
+        frame, m, (info.out_size, info.out_size), dst=out, flags=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT, borderValue=(border_value,) * 3,
     )
 
@@ -129,7 +130,7 @@ def hanning_window(size: int, power: float = 1.0) -> np.ndarray:
 
     ``power`` 1 is OSTrack's window; below 1 it is flatter (0: no window). Ours: OSTrack's maps are 16 or 24
     cells wide, ours 7 or 8, where its edge cells weigh 0.12-0.15 although they lie only 1.5 target sides
-    from the centre; the power is chosen on validation data (README deviation 36)."""
+    from the centre; the power is chosen on validation data (README deviation 31)."""
     if isinstance(power, bool) or not isinstance(power, (int, float)) or not math.isfinite(power) or power < 0:
         raise ValueError(f"window power must be a finite number >= 0, got {power!r}")
     h = (np.hanning(size + 2)[1:-1] ** float(power)).astype(np.float32)  # power 1: the same floats as before

@@ -12,6 +12,7 @@ Layers, each importing only those below it: ``graph_io`` / ``config`` / ``errors
 from __future__ import annotations
 
 import os
+import threading
 import warnings
 from importlib import resources
 from pathlib import Path
@@ -25,23 +26,26 @@ from .session import OnnxModel, read_metadata
 # The int8 variant (dynamic int8 MatMuls): within a fraction of an AUC point of the fp32 graph and the
 # fastest variant on CPUs (models/MODEL_CARD.md).
 DEFAULT_MODEL_FILE = "matrack_edge.int8.onnx"
+# The same weights exported with a batch axis, for MultiTracker (the batch-1 files run ~5-30% faster at batch 1)
+DEFAULT_BATCHED_MODEL_FILE = "matrack_edge_batch.int8.onnx"
 BACKENDS = ("onnxruntime", "openvino", "opencv")
 # what `--engine` names on the command line: OpenVINO with its precision spelled out, never its default
 ENGINES = ("onnxruntime", "openvino-f32", "openvino-bf16", "opencv")
 
 
-def default_model_path() -> Path:
-    """The shipped model: inside the installed wheel (``matrack_rt/_models``), or the source tree's
-    ``models/`` folder for an editable install."""
+def default_model_path(batched: bool = False) -> Path:
+    """The shipped model (``batched``: its batch-axis export, for MultiTracker): inside the installed wheel
+    (``matrack_rt/_models``), or the source tree's ``models/`` folder for an editable install."""
+    name = DEFAULT_BATCHED_MODEL_FILE if batched else DEFAULT_MODEL_FILE
     candidates = [
-        Path(str(resources.files("matrack_rt"))) / "_models" / DEFAULT_MODEL_FILE,
-        Path(__file__).resolve().parents[2] / "models" / DEFAULT_MODEL_FILE,
+        Path(str(resources.files("matrack_rt"))) / "_models" / name,
+        Path(__file__).resolve().parents[2] / "models" / name,
     ]
     for path in candidates:
         if path.is_file():
             return path
     raise ModelFileError(
-        f"the default model {DEFAULT_MODEL_FILE} was not found (looked in "
+        f"the default model {name} was not found (looked in "
         f"{', '.join(str(c.parent) for c in candidates)}); pass a model path"
     )
 
@@ -106,3 +110,29 @@ def load_model(engine: str | None = None, model=None, threads: int | None = None
     if engine == "opencv":
         return OpenCVDnnBackend(model, threads=threads)
     return OpenVINOBackend(model, precision=engine.removeprefix("openvino-"), threads=threads or 1)
+
+
+_SHARED: dict[tuple, object] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_default_model():
+    """``load_model()`` once per process: what ``Tracker()`` with no arguments runs on.
+
+    Every ``Tracker()`` in a process then shares one pair of onnxruntime sessions (thread-safe, read-only) instead
+    of each loading its own, whose spinning thread pools would contend for the same cores: eight ``Tracker()``
+    tracked at a seventh of the rate of eight trackers sharing one model. Engines whose backends are not
+    thread-safe (OpenVINO's infer requests, OpenCV DNN) get a fresh backend per tracker, as before. A new
+    calibration of the default model (its file changed) is picked up by the next call."""
+    path = default_model_path()
+    calib = calibration_path(path)
+    key = (str(path), calib.stat().st_mtime_ns if calib.is_file() else None)
+    with _SHARED_LOCK:
+        model = _SHARED.get(key)
+        if model is None:
+            model = load_model()
+            if not isinstance(model, OnnxModel):
+                return model
+            _SHARED.clear()
+            _SHARED[key] = model
+        return model

@@ -162,6 +162,7 @@ class ModelMetadata:
     lost_search: LostSearch | None = None  # optional: how a lost target is searched for
     window_power: float = 1.0  # optional key: the Hanning window's power (files exported before it: OSTrack's, 1)
     motion_lead: float = 0.0  # optional key: how far the search region leads the box along its velocity (0: none)
+    batch: str = "1"  # optional key: "dynamic" when every input and output has a symbolic batch axis (MultiTracker)
 
     @classmethod
     def from_props(cls, props: dict[str, str], source: str) -> ModelMetadata:
@@ -194,6 +195,7 @@ class ModelMetadata:
                 lost_search=LostSearch.from_props(props),
                 window_power=float(props.get("matrack_rt.window_power", "1.0")),
                 motion_lead=float(props.get("matrack_rt.motion_lead", "0.0")),
+                batch=props.get("matrack_rt.batch", "1"),
             )
         except ValueError as exc:
             raise ModelFileError(f"{source}: malformed matrack-rt metadata: {exc}") from exc
@@ -205,6 +207,8 @@ class ModelMetadata:
                 check_runtime_setting(key, getattr(meta, key))
             except ConfigError as exc:
                 raise ModelFileError(f"{source}: metadata {exc}") from exc
+        if meta.batch not in ("1", "dynamic"):
+            raise ModelFileError(f"{source}: metadata batch {meta.batch!r}, expected '1' or 'dynamic'")
         if meta.feat_size * meta.output_stride != meta.search_size:
             raise ModelFileError(f"{source}: feat_size x output_stride != search_size in metadata")
         return meta
@@ -325,7 +329,9 @@ def _session(path: Path, providers: list[str], threads: int, spin: bool = True) 
         raise ModelFileError(f"cannot load {path} as an ONNX model: {exc}") from exc
 
 
-def _check_io(sess: ort.InferenceSession, path: Path, inputs, outputs, shapes: dict) -> None:
+def _check_io(sess: ort.InferenceSession, path: Path, inputs, outputs, shapes: dict, batch: str = "1") -> None:
+    """The session's inputs and outputs are the contract's; each input's shape is the metadata's, its batch axis
+    1 or, for ``batch = "dynamic"``, symbolic."""
     got_in = [i.name for i in sess.get_inputs()]
     got_out = [o.name for o in sess.get_outputs()]
     if got_in != list(inputs):
@@ -333,9 +339,12 @@ def _check_io(sess: ort.InferenceSession, path: Path, inputs, outputs, shapes: d
     if not set(outputs) <= set(got_out):
         raise ModelMismatchError(f"{path}: outputs {got_out}, expected {list(outputs)}")
     for i in sess.get_inputs():
-        if i.name in shapes and list(i.shape) != list(shapes[i.name][0]):
+        want = list(shapes[i.name][0]) if i.name in shapes else None
+        if want is not None and batch == "dynamic":
+            want[0] = i.shape[0] if isinstance(i.shape[0], str) else "a symbolic batch axis"
+        if want is not None and list(i.shape) != want:
             raise ModelMismatchError(
-                f"{path}: input {i.name!r} has shape {i.shape}, but its metadata implies {list(shapes[i.name][0])}"
+                f"{path}: input {i.name!r} has shape {i.shape}, but its metadata implies {want}"
             )
         if i.name in shapes and i.type != shapes[i.name][1]:
             raise ModelMismatchError(f"{path}: input {i.name!r} is {i.type}, expected {shapes[i.name][1]}")
@@ -405,11 +414,13 @@ class OnnxModel:
         tok = {k: (list(v), f32) for k, v in m.token_shapes.items()}
         _check_io(self._g1, self.path, GRAPH1_INPUTS, GRAPH1_OUTPUTS, {
             "template_tokens": tok["template_tokens"], "search": ([1, s, s, 3], u8),
-        })
+        }, m.batch)
+        if meta2.batch != m.batch:
+            raise ModelMismatchError(f"{self.path.name} has batch {m.batch!r} but {self.ntc_path.name} {meta2.batch!r}")
         _check_io(self._g2, self.ntc_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, {
             "search_tokens": tok["search_tokens"], "dynamic_tokens": tok["dynamic_tokens"],
             "template_static": ([1, t, t, 3], u8), "template_dynamic": ([1, t, t, 3], u8),
-        })
+        }, m.batch)
         self._out1 = list(GRAPH1_OUTPUTS)
         self._out2 = list(GRAPH2_OUTPUTS)
 
@@ -428,6 +439,15 @@ class OnnxModel:
             "template_static": template_static, "template_dynamic": template_dynamic,
         })
         return float(conf.reshape(-1)[0]), tokens
+
+    def run_ntc_batch(self, search_tokens: np.ndarray, dynamic_tokens: np.ndarray, template_static: np.ndarray,
+                      template_dynamic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Graph 2 on a batch (graphs exported with ``--batch dynamic``): confidences (N,) and template tokens (N, ...)."""
+        conf, tokens = self._g2.run(self._out2, {
+            "search_tokens": search_tokens, "dynamic_tokens": dynamic_tokens,
+            "template_static": template_static, "template_dynamic": template_dynamic,
+        })
+        return conf.reshape(-1), tokens
 
     @property
     def active_providers(self) -> list[str]:

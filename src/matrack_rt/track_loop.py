@@ -106,6 +106,49 @@ def open_boxes_file(path: Path | None):
         raise OutputError(f"cannot write boxes file {path}: {exc.strerror or exc}") from exc
 
 
+def write_row(fh, path: Path | None, text: str, rows_before: int) -> None:
+    """One output line, flushed: a run stopped later keeps every row written so far."""
+    if fh is None:
+        return
+    try:
+        fh.write(text + "\n")
+        fh.flush()
+    except OSError as exc:
+        raise OutputError(f"writing {path} failed after {rows_before} rows: {exc.strerror or exc}") from exc
+
+
+def open_video(path: Path, fps: float, first: np.ndarray):
+    """The annotated video's writer, sized on the first frame."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create {path.parent}: {exc.strerror or exc}") from exc
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (first.shape[1], first.shape[0]))
+    if not writer.isOpened():
+        raise OutputError(f"cannot write video {path} (is the folder writable, the suffix .mp4?)")
+    return writer
+
+
+def ended_by(exc: BaseException) -> tuple[str, ExitCode]:
+    """Why a run stopped early, and its exit code (the rows written so far stay complete)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted: keeping what was written", ExitCode.INTERRUPTED
+    return str(exc), ExitCode.OUTPUT_ERROR if isinstance(exc, OutputError) else ExitCode.SOURCE_ERROR
+
+
+def close_outputs(s: TrackSummary, bar, fh, path: Path | None, writer, source) -> None:
+    bar.close()
+    if fh:
+        try:
+            fh.close()
+        except OSError as exc:
+            if s.exit_code == ExitCode.OK:
+                s.stop_reason, s.exit_code = f"closing {path} failed: {exc}", ExitCode.OUTPUT_ERROR
+    if writer is not None:
+        writer.release()
+    s.dropped = getattr(source, "dropped", 0)
+
+
 def run_track(tracker, source, box=None, out_txt: Path | None = None, video: Path | None = None,
               progress: bool = True, link=None, max_frames: int | None = None) -> TrackSummary:
     """Track ``source`` (an iterable of :class:`matrack_rt.video.Frame`). With ``box`` tracking
@@ -161,44 +204,17 @@ def run_track(tracker, source, box=None, out_txt: Path | None = None, video: Pat
             row = cur if tracking else NOT_TRACKING
             s.boxes.append(row)
             s.frames += 1
-            if fh:
-                try:
-                    fh.write(",".join(f"{v:.2f}" for v in row) + "\n")
-                    fh.flush()
-                except OSError as exc:
-                    raise OutputError(f"writing {out_txt} failed after {s.frames - 1} rows: "
-                                      f"{exc.strerror or exc}") from exc
+            write_row(fh, out_txt, ",".join(f"{v:.2f}" for v in row), s.frames - 1)
             if video and img is not None:
-                if writer is None:
-                    try:
-                        video.parent.mkdir(parents=True, exist_ok=True)
-                    except OSError as exc:
-                        raise OutputError(f"cannot create {video.parent}: {exc.strerror or exc}") from exc
-                    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), source.fps,
-                                             (img.shape[1], img.shape[0]))
-                    if not writer.isOpened():
-                        raise OutputError(f"cannot write video {video} (is the folder writable, the suffix .mp4?)")
+                writer = writer or open_video(video, source.fps, img)
                 writer.write(draw(img.copy(), row, ok, text))
             bar.update()
             if s.tracked:
                 bar.set_postfix(fps=f"{s.fps:.1f}", dropped=getattr(source, "dropped", 0))
-    except KeyboardInterrupt:
-        s.stop_reason, s.exit_code = "interrupted: keeping what was written", ExitCode.INTERRUPTED
-    except OutputError as exc:
-        s.stop_reason, s.exit_code = str(exc), ExitCode.OUTPUT_ERROR
-    except SourceError as exc:
-        s.stop_reason, s.exit_code = str(exc), ExitCode.SOURCE_ERROR
+    except (KeyboardInterrupt, OutputError, SourceError) as exc:
+        s.stop_reason, s.exit_code = ended_by(exc)
     finally:
-        bar.close()
-        if fh:
-            try:
-                fh.close()
-            except OSError as exc:
-                if s.exit_code == ExitCode.OK:
-                    s.stop_reason, s.exit_code = f"closing {out_txt} failed: {exc}", ExitCode.OUTPUT_ERROR
-        if writer is not None:
-            writer.release()
-        s.dropped = getattr(source, "dropped", 0)
+        close_outputs(s, bar, fh, out_txt, writer, source)
     if s.exit_code == ExitCode.OK:
         if s.skipped:
             s.exit_code = ExitCode.FRAMES_SKIPPED
@@ -206,6 +222,75 @@ def run_track(tracker, source, box=None, out_txt: Path | None = None, video: Pat
             s.exit_code = ExitCode.LINK_ERROR
             s.stop_reason = (f"MAVLink: the ground station on {link.url} went silent" if link.link_lost
                              else f"MAVLink: {link.send_errors} messages could not be sent to {link.url}")
+    if s.stop_reason:
+        print(f"matrack-rt track: {s.stop_reason}", file=sys.stderr)
+    return s
+
+
+MOT_HEADER = "frame,id,x,y,w,h,score,ok"
+
+
+def draw_targets(frame: np.ndarray, results: dict) -> np.ndarray:
+    """Every target's box with its id above it (green while tracked, red while lost)."""
+    for target_id, r in results.items():
+        x, y, w, h = r.box
+        colour = (0, 255, 0) if r.ok else (0, 0, 255)
+        cv2.rectangle(frame, (int(round(x)), int(round(y))), (int(round(x + w)), int(round(y + h))), colour, 2)
+        cv2.putText(frame, str(target_id), (int(round(x)), max(int(round(y)) - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.5, colour, 1, cv2.LINE_AA)
+    return frame
+
+
+def run_track_many(multi, source, boxes, out_csv: Path | None = None, video: Path | None = None,
+                   progress: bool = True, max_frames: int | None = None) -> TrackSummary:
+    """Track every box of ``boxes`` (added on the first good frame) through ``source`` with a
+    :class:`~matrack_rt.MultiTracker`. ``out_csv``: MOTChallenge-style rows ``frame,id,x,y,w,h,score,ok`` (frame
+    1-based, one row per target and frame, the init frame's score 1), flushed per frame; exit codes as
+    :func:`run_track`. A damaged frame is skipped and counted and writes no rows."""
+    from tqdm import tqdm
+
+    fh = open_boxes_file(out_csv)
+    s = TrackSummary()
+    writer = None
+    bar = tqdm(total=len(source) or None, unit="frame", disable=not progress)
+    try:
+        write_row(fh, out_csv, MOT_HEADER, 0)
+        for item in source:
+            if max_frames is not None and s.frames >= max_frames:
+                break
+            img = item.image
+            s.frames += 1
+            if img is None:
+                s.skipped.append(item.index)
+                bar.update()
+                continue
+            t0 = time.perf_counter()
+            if not multi.targets:
+                for box in boxes:
+                    multi.add(img, box)
+                results = multi.last_results
+                s.inits += 1
+            else:
+                results = multi.track(img)
+                s.tracked += 1
+                s.lost_frames += sum(not r.ok for r in results.values())
+                s.template_updates += sum(r.template_updated for r in results.values())
+            s.seconds += time.perf_counter() - t0
+            lines = [f"{s.frames},{i}," + ",".join(f"{v:.2f}" for v in r.box) + f",{r.score:.4f},{int(r.ok)}"
+                     for i, r in results.items()]
+            write_row(fh, out_csv, "\n".join(lines), s.frames - 1)
+            if video:
+                writer = writer or open_video(video, source.fps, img)
+                writer.write(draw_targets(img.copy(), results))
+            bar.update()
+            if s.tracked:
+                bar.set_postfix(fps=f"{s.fps:.1f}", targets=len(results))
+    except (KeyboardInterrupt, OutputError, SourceError) as exc:
+        s.stop_reason, s.exit_code = ended_by(exc)
+    finally:
+        close_outputs(s, bar, fh, out_csv, writer, source)
+    if s.exit_code == ExitCode.OK and s.skipped:
+        s.exit_code = ExitCode.FRAMES_SKIPPED
     if s.stop_reason:
         print(f"matrack-rt track: {s.stop_reason}", file=sys.stderr)
     return s

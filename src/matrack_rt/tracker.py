@@ -28,7 +28,7 @@ from .geometry import (
     CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, led_box,
     lost_search_scale, rect_from_box, scan_centres, update_velocity,
 )
-from .loader import default_model_path, load_model, onnx_model
+from .loader import default_model_path, onnx_model, shared_default_model
 from .session import LostSearch, ModelMetadata, check_runtime_setting, encode_templates
 
 DEFAULT_LOST_THRESHOLD = 0.2
@@ -82,6 +82,26 @@ class _State:
     frame_shape: tuple[int, int]
     lost_frames: int = 0  # consecutive frames with ok False: how far the search region has widened
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))  # centre px/frame, kept when coasting or leading
+
+
+@dataclass(frozen=True)
+class _Look:
+    """A frame's search region and how its peak is read."""
+
+    info: CropInfo
+    window: np.ndarray | None
+    beyond_last_region: bool  # widened or scanned: a peak there must also beat LostSearch.reacquire
+
+
+@dataclass(frozen=True)
+class _Step:
+    """Graph 1's answer for one target, decoded; ``ntc_inputs`` when an update check is due this frame."""
+
+    index: int
+    ok: bool
+    box: np.ndarray
+    score: float
+    ntc_inputs: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
 
 
 def as_bgr_frame(frame) -> np.ndarray:
@@ -148,7 +168,8 @@ class Tracker:
         model: path of graph 1, an already loaded :class:`OnnxModel` (to share it between
             trackers), or another backend; ``None`` = the shipped default model, on the engine
             ``matrack-rt calibrate --engines ...`` chose on this machine when no ``ntc_model``,
-            ``providers`` or ``intra_op_threads`` is given (else onnxruntime).
+            ``providers`` or ``intra_op_threads`` is given (else onnxruntime); every such ``Tracker()`` in a
+            process shares one loaded onnxruntime model (:func:`matrack_rt.loader.shared_default_model`).
         ntc_model: path of graph 2 when it is not beside graph 1 as ``<name>.ntc.onnx``.
         providers: onnxruntime execution providers (default: the best available, CPU last).
         intra_op_threads: graph-1 onnxruntime threads; None (default) = this machine's calibration
@@ -188,7 +209,7 @@ class Tracker:
                  template_updates: bool = True, lost_search: LostSearch | None = None,
                  window_power: float | None = None, motion_lead: float | None = None) -> None:
         if model is None and ntc_model is None and providers is None and intra_op_threads is None:
-            model = load_model()  # the shipped model; the engine calibrated here, else onnxruntime
+            model = shared_default_model()  # the shipped model, one per process; the engine calibrated here
         elif model is None:
             model = default_model_path()
         if isinstance(model, (str, os.PathLike)):
@@ -244,6 +265,16 @@ class Tracker:
 
     def track(self, frame: np.ndarray) -> TrackResult:
         """Locate the target in the next frame."""
+        img = self._checked_frame(frame)
+        look = self._plan()
+        out = self.model.run_graph1(self._state.template_tokens, crop(img, look.info)[None])
+        step = self._read(img, look, {k: v[0] for k, v in out.items()})
+        ntc = self.model.run_ntc(*step.ntc_inputs) if step.ntc_inputs is not None else None
+        return self._commit(step, ntc)
+
+    # --- one frame in steps: check, plan the region, read graph 1's answer, commit (MultiTracker batches them) ---
+    def _checked_frame(self, frame: np.ndarray) -> np.ndarray:
+        """``frame`` as BGR uint8, or an error if it cannot be tracked now (the state is untouched)."""
         st = self._state
         if st is None:
             raise NotInitializedError("track() called before init(frame, box)")
@@ -253,8 +284,11 @@ class Tracker:
                 f"frame size changed from {st.frame_shape[1]}x{st.frame_shape[0]} to "
                 f"{img.shape[1]}x{img.shape[0]}; call init() again for a new resolution"
             )
-        m = self._meta
-        ls = self.lost_search
+        return img
+
+    def _plan(self) -> _Look:
+        """Where this frame's search region is and how its peak is read, from the state alone."""
+        st, m, ls = self._state, self._meta, self.lost_search
         scanning = ls.scan > 0 and st.lost_frames >= ls.scan
         widen = ls.max_scale if scanning else lost_search_scale(st.lost_frames - ls.delay, ls.growth, ls.max_scale)
         if st.lost_frames == 0:
@@ -271,28 +305,39 @@ class Tracker:
             cx, cy = centres[(st.lost_frames - ls.scan) % len(centres)]
             info = replace(info, x0=cx - side / 2, y0=cy - side / 2)
             window = None  # no prior on where in a scanned region the target reappears
-        out, box_n, score = self._look(img, info, window)
+        return _Look(info, window, scanning or widen > 1.0)
+
+    def _read(self, img: np.ndarray, look: _Look, out: dict[str, np.ndarray]) -> _Step:
+        """Graph 1's answer for one target (``out``: its outputs without the batch axis) decoded; the NTC's
+        inputs when an update check is due."""
+        st, ls = self._state, self.lost_search
+        box_n, score, _ = decode_peak(out["score_map"][0], out["size_map"], out["offset_map"], look.window)
         index = st.frame_index + 1
-        beyond_last_region = scanning or widen > 1.0
-        ok = score > self.lost_threshold and (not beyond_last_region or score > ls.reacquire)
-        new_box = self._frame_box(box_n, info) if ok else st.box
-        confidence, updated, last_check = math.nan, False, st.last_check
-        tokens = st.template_tokens
+        ok = score > self.lost_threshold and (not look.beyond_last_region or score > ls.reacquire)
+        new_box = self._frame_box(box_n, look.info) if ok else st.box
+        ntc_inputs = None
         if ok and self.template_updates and index - st.last_check >= self.min_update_interval:
             # graph 2 scores the current dynamic template and encodes the candidate in one run
-            candidate = self._template(img, new_box)
-            confidence, candidate_tokens = self.model.run_ntc(out["search_tokens"], out["dynamic_tokens"],
-                                                              st.template_static, candidate)
+            ntc_inputs = (out["search_tokens"][None], out["dynamic_tokens"][None], st.template_static,
+                          self._template(img, new_box))
+        return _Step(index, ok, new_box, score, ntc_inputs)
+
+    def _commit(self, step: _Step, ntc: tuple[float, np.ndarray] | None) -> TrackResult:
+        """The new state from a read step and, when it ran, graph 2's (confidence, candidate tokens)."""
+        st, ls = self._state, self.lost_search
+        confidence, updated, last_check, tokens = math.nan, False, st.last_check, st.template_tokens
+        if ntc is not None:
+            confidence, candidate_tokens = ntc
             low, high = self.update_band
             if low <= confidence <= high:
                 tokens, updated = candidate_tokens, True
-            last_check = index
+            last_check = step.index
         velocity = st.velocity
-        if ok and (ls.coast or self.motion_lead):  # over the frames since the last box found, the lost ones included
-            velocity = update_velocity(st.velocity, st.box, new_box, st.lost_frames + 1)
-        self._state = replace(st, template_tokens=tokens, box=new_box, frame_index=index, last_check=last_check,
-                              lost_frames=0 if ok else st.lost_frames + 1, velocity=velocity)
-        self._last = TrackResult(tuple(float(v) for v in new_box), score, confidence, updated, ok, index)
+        if step.ok and (ls.coast or self.motion_lead):  # over the frames since the last box found, the lost ones included
+            velocity = update_velocity(st.velocity, st.box, step.box, st.lost_frames + 1)
+        self._state = replace(st, template_tokens=tokens, box=step.box, frame_index=step.index, last_check=last_check,
+                              lost_frames=0 if step.ok else st.lost_frames + 1, velocity=velocity)
+        self._last = TrackResult(tuple(float(v) for v in step.box), step.score, confidence, updated, step.ok, step.index)
         return self._last
 
     def update(self, frame: np.ndarray) -> tuple[bool, tuple[int, int, int, int]]:
@@ -324,15 +369,8 @@ class Tracker:
         return self._last
 
     # --- internals -------------------------------------------------------------------------------
-    def _look(self, img: np.ndarray, info: CropInfo, window: np.ndarray | None) -> tuple[dict, np.ndarray, float]:
-        """Graph 1 on the search crop ``info`` of ``img``: its outputs, the peak's box in crop-normalized
-        (cx, cy, w, h) and the windowed peak score."""
-        out = self.model.run_graph1(self._state.template_tokens, crop(img, info)[None])
-        box_n, score, _ = decode_peak(out["score_map"][0, 0], out["size_map"][0], out["offset_map"][0], window)
-        return out, box_n, score
-
     def _frame_box(self, box_n: np.ndarray, info: CropInfo) -> np.ndarray:
-        """A crop-normalized box from :meth:`_look` as an (x, y, w, h) frame box, clipped to the frame."""
+        """A crop-normalized peak box as an (x, y, w, h) frame box, clipped to the frame."""
         h, w = self._state.frame_shape
         return clip_box(info.to_frame(cxcywh_to_xywh(box_n * self._meta.search_size)), w, h, self.clip_margin)
 

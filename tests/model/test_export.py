@@ -189,7 +189,8 @@ def test_int8_variants_keep_metadata_and_the_maps(tmp_path, edge_export, variant
            "gates": lambda: q.int8_dynamic(src, fp32_gates=True),
            "head": lambda: q.int8_dynamic(src, static_convs=("head",), calib_frames=8),
            "hybrid": lambda: q.int8_hybrid(src, calib_frames=8), "static": lambda: q.int8_static(src, 8)}[variant]()
-    assert out.name == f"edge.{suffix}.onnx" and out.with_name(f"edge.{suffix}.ntc.onnx").is_file()
+    assert out.name == f"edge.{suffix}.onnx" and not out.with_name(f"edge.{suffix}.ntc.onnx").exists()
+    assert OnnxModel(out).ntc_path == tmp_path / "edge.ntc.onnx"  # the variant shares the fp32 graph's NTC
     nodes = onnx.load(str(out)).graph.node
     assert {n.op_type for n in nodes} & int8_ops
     if variant == "hybrid":  # the stem's convolutions in int8, the head's in fp32, the MatMuls dynamic

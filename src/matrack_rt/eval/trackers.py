@@ -1,6 +1,8 @@
 """Trackers the evaluation runner can build by name, in any worker process.
 
-- ``matrack``: this project's tracker (``model`` = graph-1 path, default the shipped model).
+- ``matrack``: this project's tracker (``model`` = graph-1 path, default the shipped model); with ``companions``
+  K > 0 the target is tracked by a :class:`~matrack_rt.MultiTracker` beside K other boxes of its size (how a
+  target fares in a batch: dynamic int8 shares one quantization scale over it).
 - ``static``: the do-nothing baseline, the first box on every frame.
 - ``mil``: OpenCV's ``cv2.TrackerMIL``.
 - ``nano``: OpenCV's ``cv2.TrackerNano`` (``model`` = folder with NanoTrack's backbone and head ONNX).
@@ -28,7 +30,8 @@ class TrackerSpec:
     model: str | None = None
     name: str | None = None
     threads: int | None = None  # graph-1 threads (None: the model's default)
-    engine: str = "onnxruntime"  # matrack only: one of backends.ENGINES
+    engine: str = "onnxruntime"  # matrack only: one of loader.ENGINES
+    companions: int = 0  # matrack only: other targets tracked in the same batch (MultiTracker; 0: a Tracker)
 
     def __post_init__(self) -> None:
         from ..loader import ENGINES
@@ -39,6 +42,10 @@ class TrackerSpec:
             raise ConfigError(f"unknown engine {self.engine!r}; expected one of {ENGINES}")
         if self.engine != "onnxruntime" and self.kind != "matrack":
             raise ConfigError(f"--engine applies to the matrack tracker only, not {self.kind!r}")
+        if self.companions and (self.kind != "matrack" or self.engine != "onnxruntime"):
+            raise ConfigError("--companions applies to the matrack tracker on onnxruntime only")
+        if not isinstance(self.companions, int) or self.companions < 0:
+            raise ConfigError(f"companions must be an int >= 0, got {self.companions!r}")
         if self.kind in ("nano", "vit") and not self.model:
             raise ConfigError(f"tracker {self.kind!r} needs its model files (--model)")
 
@@ -56,10 +63,45 @@ class TrackerSpec:
             from ..loader import load_model
             from ..tracker import Tracker
 
-            return Tracker(load_model(self.engine, self.model, self.threads))
+            model = load_model(self.engine, self.model, self.threads)
+            return CompanionTracker(model, self.companions) if self.companions else Tracker(model)
         if self.kind == "static":
             return FirstBoxTracker()
         return OpenCVTracker(self)
+
+
+def companion_boxes(box, frame_shape: tuple[int, int], k: int) -> list[np.ndarray]:
+    """``k`` boxes of ``box``'s size spread over the frame: two rows (a quarter and three quarters down), evenly
+    across, each kept inside the frame. Deterministic, so every tracker meets the same company."""
+    h, w = frame_shape
+    bw, bh = min(float(box[2]), w - 1.0), min(float(box[3]), h - 1.0)
+    out = []
+    for i in range(k):
+        cx = w * (i // 2 + 0.5) / ((k + 1) // 2)
+        cy = h * (0.25 if i % 2 == 0 else 0.75)
+        out.append(np.array([min(max(cx - bw / 2, 0.0), w - bw), min(max(cy - bh / 2, 0.0), h - bh), bw, bh]))
+    return out
+
+
+class CompanionTracker:
+    """One target tracked by a MultiTracker beside ``companions`` others (:func:`companion_boxes`); answers
+    the target's result, as a Tracker would."""
+
+    def __init__(self, model, companions: int) -> None:
+        from ..multi import MultiTracker
+
+        self.multi = MultiTracker(model)
+        self.companions = companions
+
+    def init(self, frame: np.ndarray, box) -> None:
+        for target in self.multi.targets:
+            self.multi.remove(target)
+        self.target = self.multi.add(frame, box)
+        for other in companion_boxes(box, frame.shape[:2], self.companions):
+            self.multi.add(frame, other)
+
+    def track(self, frame: np.ndarray):
+        return self.multi.track(frame)[self.target]
 
 
 class FirstBoxTracker:

@@ -73,23 +73,32 @@ def set_metadata(proto: onnx.ModelProto, meta: dict[str, str]) -> None:
         proto.metadata_props.add(key=k, value=v)
 
 
-def _export(module: nn.Module, args: tuple, path: Path, inputs, outputs, opset: int) -> None:
+BATCHES = ("1", "dynamic")
+
+
+def _export(module: nn.Module, args: tuple, path: Path, inputs, outputs, opset: int, batch: str = "1") -> None:
+    # batch "dynamic": axis 0 of every input and output is symbolic ("batch"), for MultiTracker's one call per frame
+    axes = {name: {0: "batch"} for name in (*inputs, *outputs)} if batch == "dynamic" else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # TorchScript exporter's deprecation chatter
         torch.onnx.export(
             module, args, str(path), input_names=list(inputs), output_names=list(outputs),
-            opset_version=opset, do_constant_folding=True, dynamo=False,
+            opset_version=opset, do_constant_folding=True, dynamo=False, dynamic_axes=axes,
         )
 
 
-def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPSET) -> tuple[Path, Path]:
-    """Write graph 1 to ``out_path`` and graph 2 beside it (``ntc_path_for``); batch 1, fixed shapes.
+def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPSET,
+                  batch: str = "1") -> tuple[Path, Path]:
+    """Write graph 1 to ``out_path`` and graph 2 beside it (``ntc_path_for``); fixed shapes, batch 1 or (``batch =
+    "dynamic"``) a symbolic batch axis, which the metadata key ``matrack_rt.batch`` records.
 
     Returns both paths. The model is put in eval mode first: with Gumbel noise or batch statistics
     in the graph the export would be neither deterministic nor correct.
     """
     if not 17 <= opset <= 20:
         raise ValueError(f"opset must be in the portable range 17..20, got {opset}")
+    if batch not in BATCHES:
+        raise ValueError(f"batch must be one of {BATCHES}, got {batch!r}")
     model = model.eval()
     g1_path = Path(out_path)
     g2_path = Path(ntc_path_for(str(g1_path)))
@@ -116,9 +125,11 @@ def export_graphs(model: MATrack, out_path: str | Path, opset: int = DEFAULT_OPS
         (Graph2View(model).eval(), args2, g2_path, GRAPH2_INPUTS, GRAPH2_OUTPUTS, ROLE_NTC),
     ):
         tmp = path.with_name(path.name + ".tmp")
-        _export(module, args, tmp, names_in, names_out, opset)
+        _export(module, args, tmp, names_in, names_out, opset, batch)
         proto = onnx.load(str(tmp))
-        set_metadata(proto, {**metadata_for(model, role, mid), **flops})
+        # files with a fixed batch carry no key (the runtime reads its absence as "1"), so they stay as they were
+        batch_key = {"matrack_rt.batch": batch} if batch != "1" else {}
+        set_metadata(proto, {**metadata_for(model, role, mid), **flops, **batch_key})
         onnx.checker.check_model(proto, full_check=True)
         onnx.save(proto, str(tmp))
         tmp.replace(path)
