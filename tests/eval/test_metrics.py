@@ -249,3 +249,28 @@ def test_scores_by_visibility_splits_sequences_and_pools_spans():
 ])
 def test_on_target_reads_the_centre_against_the_targets_side(box, truth, expected):
     assert on_target(box, np.array(truth, float)) is expected
+
+
+def _iou_track(ious):
+    """Predicted boxes whose IoU with a fixed 10x10 truth box is 1 (on) or 0 (off), frame by frame."""
+    gt = np.tile([5.0, 5.0, 10.0, 10.0], (len(ious), 1))
+    pred = np.array([[5.0, 5.0, 10.0, 10.0] if on else [50.0, 50.0, 10.0, 10.0] for on in ious])
+    return pred, gt
+
+
+@pytest.mark.parametrize("track, valid_off, within, events", [
+    ([1] * 10, (), 3, []),                              # never off
+    ([1, 1, 0, 0, 0, 0, 0, 0], (), 3, [2]),             # off for good: one event where it fell
+    ([1, 1, 0, 1, 1, 1], (), 3, []),                    # back within the window: no failure
+    ([1, 1, 0, 0, 0, 1, 1], (), 2, [2]),                # back, but only after the window
+    ([1, 0, 0, 0, 1, 1, 0, 0, 0, 0], (), 2, [1, 6]),    # two failures, a recovery between
+    ([1, 1, 0, 0, 0, 0], (2, 3, 4, 5), 2, []),          # the target is hidden: not the tracker's failure
+    ([1, 1, 1, 0, 1, 0, 0], (4,), 2, [3]),              # a hidden frame is skipped, not a recovery
+])
+def test_failure_events_count_falls_to_zero_that_do_not_recover(track, valid_off, within, events):
+    from matrack_rt.eval.metrics import failure_events
+
+    pred, gt = _iou_track(track)
+    valid = np.ones(len(track), bool)
+    valid[list(valid_off)] = False
+    assert failure_events(pred, gt, valid, within) == events

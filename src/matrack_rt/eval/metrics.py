@@ -181,6 +181,31 @@ def reacquisition(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, min_hidde
     return {"spans": len(spans), "reacquired": len(frames), "frames": frames}
 
 
+FAILURE_WITHIN = 30  # frames a lost track has to come back before it counts as a failure (1 s at 30 fps)
+
+
+def failure_events(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, within: int = FAILURE_WITHIN) -> list[int]:
+    """Frames where a track fails (ours, in the spirit of VOT's failures without its re-initialization): the
+    IoU with a visible target falls from above 0 to 0 and stays 0 over the next ``within`` frames that have a
+    visible target. Frames without one are skipped (a hidden target is not the tracker's failure); frame 0 is
+    the init. One bad frame that ends a track counts once, however long the track stays lost."""
+    if within < 1:
+        raise InvalidBoxError(f"within must be >= 1, got {within}")
+    iou = overlap_ratio(pred, gt)
+    valid = np.asarray(valid, bool).reshape(-1)
+    if valid.shape[0] != iou.shape[0]:
+        raise InvalidBoxError(f"{valid.shape[0]} visibility flags for {iou.shape[0]} frames; they must match")
+    frames = np.flatnonzero(valid)
+    frames = frames[frames > 0]
+    hit = iou[frames] > 0
+    events, on = [], True  # the init box is on the target
+    for k, frame in enumerate(frames):
+        if on and not hit[k] and not hit[k + 1:k + 1 + within].any():
+            events.append(int(frame))
+        on = bool(hit[k])
+    return events
+
+
 def scores_by_visibility(per_sequence: list[dict]) -> dict[str, dict]:
     """Mean AUC of the sequences whose target is hidden for a while (entries with ``hidden_spans`` > 0)
     and of the others, with their counts, and over the hidden spans how many were re-acquired
@@ -213,7 +238,7 @@ def paired_auc_difference(a: dict[str, float], b: dict[str, float]) -> dict:
     per-sequence differences A - B, its standard error, and how many sequences A wins, loses and ties
     (within 1e-9). Paired, because both ran on the same frames: a sequence that is hard for both
     cancels out, so the spread says how far a gap between two trackers is more than the chaos of
-    single runs (the ship rules of benchmarks/results/eval/ compare such gaps)."""
+    single runs (selection/ship_check.py compares such gaps)."""
     if set(a) != set(b):
         raise InvalidBoxError(f"the two trackers were scored on different sequences: only in A {sorted(set(a) - set(b))}, "
                               f"only in B {sorted(set(b) - set(a))}")

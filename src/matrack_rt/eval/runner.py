@@ -22,8 +22,8 @@ import numpy as np
 from ..errors import DatasetError
 from .datasets import Sequence, load_dataset, read_boxes, restart_segments
 from .metrics import (
-    dataset_scores, mean_of_runs, ope_scores, paired_auc_difference, reacquisition, scores_by_size, scores_by_visibility,
-    target_size_px,
+    FAILURE_WITHIN, dataset_scores, failure_events, mean_of_runs, ope_scores, paired_auc_difference, reacquisition,
+    scores_by_size, scores_by_visibility, target_size_px,
 )
 from .trackers import TrackerSpec
 
@@ -114,7 +114,7 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
     result_dir = Path(result_dir)
     per_seq, frames, seconds = [], 0, 0.0
     for seq in seqs:
-        per_segment, segment_back = [], []
+        per_segment, segment_back, segment_failures = [], [], []
         for s in restart_segments(seq, restarts):
             path = result_dir / f"{s.name}.txt"
             if not path.is_file():
@@ -124,6 +124,7 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
                 raise DatasetError(f"{path}: {len(pred)} boxes for {len(s)} frames")
             per_segment.append(ope_scores(pred, s.ground_truth))
             segment_back.append(reacquisition(pred, s.ground_truth, s.valid_mask()))
+            segment_failures.append(len(failure_events(pred, s.ground_truth, s.valid_mask())))
             tpath = result_dir / f"{s.name}_time.txt"
             if tpath.is_file():
                 t = np.loadtxt(tpath, ndmin=1)
@@ -133,11 +134,15 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
         per_seq[-1].update(name=seq.name, target_size_px=target_size_px(seq.ground_truth),
                            hidden_spans=sum(b["spans"] for b in segment_back),
                            reacquired=sum(b["reacquired"] for b in segment_back),
-                           reacquire_frames=[f for b in segment_back for f in b["frames"]])
+                           reacquire_frames=[f for b in segment_back for f in b["frames"]],
+                           failures=float(np.mean(segment_failures)))
     scores = dataset_scores(per_seq)
     scores["per_sequence"] = [{k: s[k] for k in ("name", "auc", "precision", "norm_precision", "target_size_px",
-                                                 "hidden_spans", "reacquired")}
+                                                 "hidden_spans", "reacquired", "failures")}
                               for s in per_seq]
+    # failure events (metrics.failure_events), per sequence the mean over its restart segments
+    scores["failures"] = {"total": float(sum(s["failures"] for s in per_seq)), "within_frames": FAILURE_WITHIN,
+                          "sequences_with_failures": sum(s["failures"] > 0 for s in per_seq)}
     scores["by_target_size"] = scores_by_size(per_seq)
     scores["by_visibility"] = scores_by_visibility(per_seq)
     scores["fps"] = frames / seconds if seconds > 0 else float("nan")
@@ -210,6 +215,13 @@ def format_breakdown(table: dict[str, dict]) -> str:
     head = f"{'sequence':<28}{'size px':>8}" + "".join(f"{n:>{w[n]}}" for n in names)
     lines = [head] + [f"{s['name'][:27]:<28}{s['target_size_px']:>8.1f}" + "".join(f"{100 * auc[n][s['name']]:>{w[n]}.1f}" for n in names)
                       for s in seqs]
+    if all("failures" in table[n] for n in names):  # failure events: IoU 0 and no recovery within the window
+        fails = {n: {s["name"]: s["failures"] for s in table[n]["per_sequence"]} for n in names}
+        within = table[names[0]]["failures"]["within_frames"]
+        lines.append(f"failures (IoU 0, not back within {within} frames)")
+        lines += [f"{s['name'][:27]:<28}{'':>8}" + "".join(f"{fails[n][s['name']]:>{w[n]}.1f}" for n in names)
+                  for s in seqs if any(fails[n][s["name"]] for n in names)]
+        lines.append(f"{'all sequences':<28}{'':>8}" + "".join(f"{table[n]['failures']['total']:>{w[n]}.1f}" for n in names))
     lines.append(f"{'target size bin':<28}{'seqs':>8}")
     for label, b in table[names[0]]["by_target_size"].items():
         lines.append(f"{label + ' px':<28}{b['sequences']:>8}" + "".join(f"{100 * table[n]['by_target_size'][label]['auc']:>{w[n]}.1f}"
