@@ -9,8 +9,8 @@ Tracks both sets with ``matrack-rt eval``'s runner (the model's own settings) on
 each engine, the same frames for all, and writes ``<fp32 name>.engines.json`` beside the
 fp32 graph: per engine and set the AUC, the reference AUC and their difference (``drift``), with the
 model id and this command. ``matrack-rt calibrate --engines`` lets an engine compete only when each
-drift is within ``matrack_rt.calibration.DRIFT_BOUND`` (1 AUC point: issue 10's bound for a shipped
-variant). The file is written whole at the end (a failed run leaves the old one as it was).
+drift is within ``matrack_rt.calibration.DRIFT_BOUND`` (1 AUC point, the bound a shipped
+variant keeps). The file is written whole at the end (a failed run leaves the old one as it was).
 
 ``--restarts K`` reads each set as the mean over K runs per sequence from later start frames (``matrack-rt
 eval --restarts``). One pass is chaotic: OpenVINO f32, equal to onnxruntime to 1e-6 per call, drifted

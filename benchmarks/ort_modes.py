@@ -1,6 +1,6 @@
 #!/usr/bin/env python
-"""Graph 1 alone under onnxruntime session settings, in interleaved rounds (issue 10: why 2 threads gain
-less than 2x; what the session options buy before they go into the runtime).
+"""Graph 1 alone under onnxruntime session settings, in interleaved rounds: why 2 threads gain
+less than 2x, and what the session options buy before they go into the runtime.
 
     python benchmarks/ort_modes.py MODEL.onnx [--rounds 25] [--runs 30] [--json OUT.json]
 

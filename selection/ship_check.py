@@ -38,7 +38,7 @@ DRIFT_ONLY_SETS = ("dev_r20", "heldout")  # read for rule (iv) only: not paired 
 
 
 def drift(reports: dict, int8: str, fp32: str, sets: tuple[str, ...] = DRIFT_SETS) -> dict[str, float]:
-    """int8 minus fp32 AUC on ``sets`` (issue 10's drift)."""
+    """int8 minus fp32 AUC on ``sets`` (the int8 drift)."""
     return {s: reports[s][int8]["auc"] - reports[s][fp32]["auc"] for s in sets}
 
 

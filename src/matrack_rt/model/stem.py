@@ -94,7 +94,7 @@ class MobileNetV2Stem(nn.Module):
     A 2x2 cell of the stride-8 map spans 16 px with an 8 px step, so the (S/8 - 1)^2 grid splits
     into ordinary patches and O-patches exactly as the 16/8 patch conv does (128 px -> 15x15 ->
     8x8 + 7x7). The stride-8 stage is kept (not a dilated stride-16 stage): it is cheap, and on
-    real night footage its ImageNet features held up better than deeper ones (issue 9's
+    real night footage its ImageNet features held up better than deeper ones (a
     training-free measurement: 0.50 vs 0.26 AUC on darkened dev sequences).
 
     BatchNorm stays in eval mode (frozen running statistics, as SiamRPN++ freezes its backbone's):

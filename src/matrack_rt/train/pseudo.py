@@ -1,4 +1,4 @@
-"""Pseudo-labelled tracking sequences from unlabeled video (issue 9, "more real appearance").
+"""Pseudo-labelled tracking sequences from unlabeled video (more real appearance to train on).
 
 A teacher tracker (NanoTrack v2 through ``cv2.TrackerNano``, Apache-2.0) follows objects that move in
 the clip; a track is kept only if it survives a forward-backward check: tracking the same frames

@@ -64,7 +64,7 @@ def _check_weight(name: str, v: Any) -> None:
 
 @dataclass(frozen=True)
 class DistillConfig:
-    """A frozen teacher's predictions as further stage-1 targets (ours; README deviation 30).
+    """A frozen teacher's predictions as further stage-1 targets (ours; README deviation 27).
 
     ``teacher`` is a matrack-rt checkpoint whose model takes the same crops as the trained one (template and
     search size and factor), or a list of such checkpoints (ours): an
