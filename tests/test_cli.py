@@ -146,7 +146,10 @@ def test_eval_writes_results_resumes_and_report_recomputes(micro_export, tmp_pat
         gt = seqs[row["name"]].ground_truth
         assert row["auc"] == pytest.approx(ope_scores(np.repeat(gt[:1], len(gt), 0), gt)["auc"])
         assert row["target_size_px"] == pytest.approx(target_size_px(gt))
-    assert sum(b["sequences"] for b in table["ours"]["by_target_size"].values()) == len(names)
+        h, w = cv2.imread(seqs[row["name"]].frames[0]).shape[:2]
+        assert row["target_size_percent"] == pytest.approx(100 * target_size_px(gt) / (w * h) ** 0.5)
+    for key in ("by_target_size", "by_relative_size"):
+        assert sum(b["sequences"] for b in table["ours"][key].values()) == len(names)
 
 
 def test_opencv_mil_runs_through_the_runner(tmp_path):

@@ -274,3 +274,14 @@ def test_failure_events_count_falls_to_zero_that_do_not_recover(track, valid_off
     valid = np.ones(len(track), bool)
     valid[list(valid_off)] = False
     assert failure_events(pred, gt, valid, within) == events
+
+
+def test_relative_size_bins_use_the_share_of_the_frame():
+    from matrack_rt.eval.metrics import RELATIVE_SIZE_BIN_EDGES, scores_by_size
+
+    seqs = [{"auc": a, "precision": a, "target_size_percent": pct, "target_size_px": 20.0}
+            for a, pct in ((0.2, 1.0), (0.4, 3.0), (0.6, 4.9), (0.8, 12.0))]
+    bins = scores_by_size(seqs, RELATIVE_SIZE_BIN_EDGES, "target_size_percent")
+    assert list(bins) == ["<2", "2-5", ">=10"]  # one absolute bin for all four, three relative ones
+    assert bins["2-5"] == {"sequences": 2, "auc": pytest.approx(0.5), "precision": pytest.approx(0.5)}
+    assert list(scores_by_size(seqs)) == ["16-32"]

@@ -128,6 +128,9 @@ def dataset_scores(per_sequence: list[dict]) -> dict:
 # Target-size bins of the breakdown (px, the geometric mean of w and h): under 8 px is what UAV
 # benchmarks call a tiny object, where a one-pixel error already costs a large share of the IoU.
 SIZE_BIN_EDGES = (8.0, 16.0, 32.0)
+# The same size relative to the frame (percent of sqrt(W * H)), which does not change when a dataset's frames are
+# rescaled: UAV123 / LaSOT call a target small by its share of the image, and aerial footage is where it is small.
+RELATIVE_SIZE_BIN_EDGES = (2.0, 5.0, 10.0)
 
 
 def target_size_px(gt: np.ndarray) -> float:
@@ -222,13 +225,14 @@ def scores_by_visibility(per_sequence: list[dict]) -> dict[str, dict]:
     return out
 
 
-def scores_by_size(per_sequence: list[dict], edges: tuple[float, ...] = SIZE_BIN_EDGES) -> dict[str, dict]:
-    """Mean AUC / precision of the sequences in each target-size bin (by ``target_size_px``), with
-    their count; bins without sequences are left out. Entries need ``auc``, ``precision`` and
-    ``target_size_px``."""
+def scores_by_size(per_sequence: list[dict], edges: tuple[float, ...] = SIZE_BIN_EDGES,
+                   key: str = "target_size_px") -> dict[str, dict]:
+    """Mean AUC / precision of the sequences in each target-size bin (by ``key``: ``target_size_px``, or
+    ``target_size_percent`` with :data:`RELATIVE_SIZE_BIN_EDGES`), with their count; bins without sequences are
+    left out. Entries need ``auc``, ``precision`` and ``key``."""
     bins: dict[str, list[dict]] = {}
-    for s in sorted(per_sequence, key=lambda s: s["target_size_px"]):
-        bins.setdefault(size_bin_label(s["target_size_px"], edges), []).append(s)
+    for s in sorted(per_sequence, key=lambda s: s[key]):
+        bins.setdefault(size_bin_label(s[key], edges), []).append(s)
     return {label: {"sequences": len(v), "auc": float(np.mean([s["auc"] for s in v])),
                     "precision": float(np.mean([s["precision"] for s in v]))} for label, v in bins.items()}
 

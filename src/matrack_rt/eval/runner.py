@@ -22,8 +22,8 @@ import numpy as np
 from ..errors import DatasetError
 from .datasets import Sequence, load_dataset, read_boxes, restart_segments
 from .metrics import (
-    FAILURE_WITHIN, dataset_scores, failure_events, mean_of_runs, ope_scores, paired_auc_difference, reacquisition,
-    scores_by_size, scores_by_visibility, target_size_px,
+    FAILURE_WITHIN, RELATIVE_SIZE_BIN_EDGES, dataset_scores, failure_events, mean_of_runs, ope_scores,
+    paired_auc_difference, reacquisition, scores_by_size, scores_by_visibility, target_size_px,
 )
 from .trackers import TrackerSpec
 
@@ -106,6 +106,14 @@ def run_dataset(spec: TrackerSpec, dataset: str, root: str | Path, results: str 
     return out
 
 
+def frame_side(seq: Sequence) -> float:
+    """sqrt(W * H) of the sequence's frames (its first frame read), what a relative target size is a share of."""
+    first = cv2.imread(seq.frames[0], cv2.IMREAD_UNCHANGED)
+    if first is None:
+        raise DatasetError(f"cannot read frame {seq.frames[0]}")
+    return float(np.sqrt(first.shape[0] * first.shape[1]))
+
+
 def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 1) -> dict:
     """Dataset scores of one tracker's result folder (missing sequences are an error), with FPS
     from the time files when present (frames / total seconds, init frame excluded). With restarts,
@@ -131,19 +139,21 @@ def score_results(result_dir: str | Path, seqs: list[Sequence], restarts: int = 
                 frames += len(t) - 1
                 seconds += float(t[1:].sum())
         per_seq.append(mean_of_runs(per_segment))
-        per_seq[-1].update(name=seq.name, target_size_px=target_size_px(seq.ground_truth),
+        size = target_size_px(seq.ground_truth)
+        per_seq[-1].update(name=seq.name, target_size_px=size, target_size_percent=100 * size / frame_side(seq),
                            hidden_spans=sum(b["spans"] for b in segment_back),
                            reacquired=sum(b["reacquired"] for b in segment_back),
                            reacquire_frames=[f for b in segment_back for f in b["frames"]],
                            failures=float(np.mean(segment_failures)))
     scores = dataset_scores(per_seq)
     scores["per_sequence"] = [{k: s[k] for k in ("name", "auc", "precision", "norm_precision", "target_size_px",
-                                                 "hidden_spans", "reacquired", "failures")}
+                                                 "target_size_percent", "hidden_spans", "reacquired", "failures")}
                               for s in per_seq]
     # failure events (metrics.failure_events), per sequence the mean over its restart segments
     scores["failures"] = {"total": float(sum(s["failures"] for s in per_seq)), "within_frames": FAILURE_WITHIN,
                           "sequences_with_failures": sum(s["failures"] > 0 for s in per_seq)}
     scores["by_target_size"] = scores_by_size(per_seq)
+    scores["by_relative_size"] = scores_by_size(per_seq, RELATIVE_SIZE_BIN_EDGES, "target_size_percent")
     scores["by_visibility"] = scores_by_visibility(per_seq)
     scores["fps"] = frames / seconds if seconds > 0 else float("nan")
     scores["sequences"] = len(seqs)
@@ -222,10 +232,14 @@ def format_breakdown(table: dict[str, dict]) -> str:
         lines += [f"{s['name'][:27]:<28}{'':>8}" + "".join(f"{fails[n][s['name']]:>{w[n]}.1f}" for n in names)
                   for s in seqs if any(fails[n][s["name"]] for n in names)]
         lines.append(f"{'all sequences':<28}{'':>8}" + "".join(f"{table[n]['failures']['total']:>{w[n]}.1f}" for n in names))
-    lines.append(f"{'target size bin':<28}{'seqs':>8}")
-    for label, b in table[names[0]]["by_target_size"].items():
-        lines.append(f"{label + ' px':<28}{b['sequences']:>8}" + "".join(f"{100 * table[n]['by_target_size'][label]['auc']:>{w[n]}.1f}"
-                                                                      for n in names))
+    for key, title, unit in (("by_target_size", "target size bin", " px"),
+                             ("by_relative_size", "size, % of the frame's side", "%")):
+        if key not in table[names[0]]:
+            continue
+        lines.append(f"{title:<28}{'seqs':>8}")
+        for label, b in table[names[0]][key].items():
+            lines.append(f"{label + unit:<28}{b['sequences']:>8}" + "".join(f"{100 * table[n][key][label]['auc']:>{w[n]}.1f}"
+                                                                        for n in names))
     vis = {n: table[n].get("by_visibility", {}) for n in names}
     if "hidden" in vis[names[0]]:  # sequences whose target is hidden for a while, and its re-acquisition
         h = vis[names[0]]["hidden"]
