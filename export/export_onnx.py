@@ -5,6 +5,7 @@
                                  [--name FILE_STEM] [--opset 17] [--batch 1|dynamic] [--save-checkpoint] [--lost-threshold T]
                                  [--lost-search GROWTH,MAX_SCALE,DELAY]
                                  [--update-band LOW,HIGH] [--window-power G] [--motion-lead L]
+                                 [--scale-penalty K] [--size-lr R]
 
 Writes DIR/<stem>.onnx (graph 1: backbone + head) and DIR/<stem>.ntc.onnx (graph 2: NTC); <stem>
 defaults to matrack_<config>. With --save-checkpoint also DIR/<stem>.pt, the checkpoint exported from.
@@ -46,6 +47,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="power of the Hanning window the graphs recommend (default: not stored = 1, OSTrack's)")
     ap.add_argument("--motion-lead", type=float,
                     help="frames of velocity the search region leads a tracked box by, in [0, 2] (default: not stored = 0)")
+    ap.add_argument("--scale-penalty", type=float,
+                    help="SiamRPN's size-change penalty k ranking the peak, in [0, 1] (default: not stored = 0)")
+    ap.add_argument("--size-lr", type=float,
+                    help="SiamRPN's size smoothing rate, in [0, 1] (default: not stored = 0, the peak's own size)")
     args = ap.parse_args(argv)
 
     if args.checkpoint:
@@ -69,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         if not 0 <= args.lost_threshold < 1:
             ap.error(f"--lost-threshold must be in [0, 1), got {args.lost_threshold}")
         extra["matrack_rt.lost_threshold"] = repr(float(args.lost_threshold))
-    for key in ("window_power", "motion_lead"):
+    for key in ("window_power", "motion_lead", "scale_penalty", "size_lr"):
         if getattr(args, key) is not None:
             try:
                 extra[f"matrack_rt.{key}"] = repr(check_runtime_setting(key, getattr(args, key)))

@@ -188,3 +188,31 @@ def test_coasted_box(lost_frames, coast, expected):
 ])
 def test_led_box(lead, expected):
     np.testing.assert_allclose(led_box((10, 20, 8, 6), np.array([3.0, -2.0]), lead), expected)
+
+
+@pytest.mark.parametrize("pred, last, k, expected", [
+    ((0.2, 0.2), (0.2, 0.2), 0.5, 1.0),                                  # the same size: no penalty
+    ((0.4, 0.4), (0.2, 0.2), 0.0, 1.0),                                  # k 0: none
+    ((0.4, 0.4), (0.2, 0.2), 0.5, float(np.exp(-(2.0 - 1) * 0.5))),      # twice the size (padding scales too)
+    ((0.1, 0.1), (0.2, 0.2), 0.5, float(np.exp(-(2.0 - 1) * 0.5))),      # half: the same penalty as twice
+    ((0.4, 0.1), (0.2, 0.2), 0.5,                                        # aspect 4:1 and the padded size 1.19x
+     float(np.exp(-(4.0 * np.sqrt(0.65 * 0.35) / 0.4 - 1) * 0.5))),
+])
+def test_size_change_penalty_is_siamrpns(pred, last, k, expected):
+    from matrack_rt.geometry import size_change_penalty
+
+    size = np.array(pred, np.float32).reshape(2, 1, 1)
+    assert size_change_penalty(size, np.array(last), k)[0, 0] == pytest.approx(expected, rel=1e-5)
+
+
+def test_rank_weight_moves_the_peak_but_not_the_score_it_reports():
+    from matrack_rt.geometry import decode_peak
+
+    score = np.array([[0.9, 0.8], [0.1, 0.1]], np.float32)
+    size = np.full((2, 2, 2), 0.25, np.float32)
+    offset = np.full((2, 2, 2), 0.5, np.float32)
+    weight = np.array([[0.5, 1.0], [1.0, 1.0]], np.float32)   # the first cell's size jumps
+    box, value, raw = decode_peak(score, size, offset, None, weight)
+    assert box[:2].tolist() == [0.75, 0.25] and value == pytest.approx(0.8) and raw == pytest.approx(0.8)
+    box, value, _ = decode_peak(score, size, offset)
+    assert box[:2].tolist() == [0.25, 0.25] and value == pytest.approx(0.9)

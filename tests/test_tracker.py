@@ -146,6 +146,36 @@ def test_window_power_decides_between_an_edge_and_a_centre_peak(stored, given, e
     assert cx == pytest.approx(40.0 if expect_edge else 80.0)
 
 
+@pytest.mark.parametrize("stored, given, expect_big", [
+    (0.0, None, True),    # no penalty (the default): the stronger peak of twice the size wins
+    (0.0, 1.0, False),    # a penalty of k = 1 halves it (exp(-1) at twice the size): the same-size peak wins
+    (1.0, None, False),   # the metadata's penalty
+    (1.0, 0.0, True),     # the argument overrides it
+])
+def test_scale_penalty_prefers_the_peak_that_keeps_the_size(stored, given, expect_big, rng):
+    class TwoSizes(ScriptedBackend):
+        def run_graph1(self, template_tokens, search):
+            out = super().run_graph1(template_tokens, search)
+            out["score_map"][0, 0, 1, 1] = 0.6   # the last box's size (20 px in an 80 px region: 0.25)
+            out["size_map"][0, :, 1, 1] = (0.25, 0.25)
+            return out
+
+    box = first_box(TwoSizes([(0.8, (2, 2), (0.5, 0.5), 0.9)]), (60, 40, 20, 20), rng, {"scale_penalty": stored},
+                    hanning=False, scale_penalty=given)
+    assert box[2] == pytest.approx(40.0 if expect_big else 20.0)
+
+
+@pytest.mark.parametrize("size_lr, width", [
+    (0.0, 40.0),                     # none: the peak's own size (twice the box)
+    (0.5, 20.0 + 0.5 * 0.8 * 20.0),  # moved towards it by lr x penalty (1, no k) x score (0.8)
+])
+def test_size_lr_smooths_the_size_about_the_peaks_centre(size_lr, width, rng):
+    box = first_box(ScriptedBackend([(0.8, (1, 1), (0.5, 0.5), 0.9)]), (60, 40, 20, 20), rng, {},
+                    hanning=False, size_lr=size_lr)
+    assert box[2] == pytest.approx(width) and box[3] == pytest.approx(width)
+    assert box[0] + box[2] / 2 == pytest.approx(30 + 1.5 / 4 * 80)  # the centre is the peak's either way
+
+
 @pytest.mark.parametrize("min_side, side", [(0, 20.0), (64, 64.0), (10, 20.0)])
 def test_search_region_floor_from_the_metadata_decodes_in_the_wider_region(min_side, side, rng):
     # a 5 x 5 target: the region is ceil(5 * 4) = 20 px, or the metadata's floor when larger
@@ -472,6 +502,10 @@ def test_template_updates_off_never_runs_the_ntc(rng):
         ({"motion_lead": 2.5}, "motion_lead"),
         ({"motion_lead": float("inf")}, "motion_lead"),
         ({"motion_lead": True}, "motion_lead"),
+        ({"scale_penalty": -0.1}, "scale_penalty"),
+        ({"scale_penalty": 1.5}, "scale_penalty"),
+        ({"size_lr": 1.2}, "size_lr"),
+        ({"size_lr": "slow"}, "size_lr"),
         ({"clip_margin": -1}, "clip_margin"),
     ],
 )

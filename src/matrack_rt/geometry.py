@@ -137,18 +137,36 @@ def hanning_window(size: int, power: float = 1.0) -> np.ndarray:
     return np.outer(h, h)
 
 
+def size_change_penalty(size: np.ndarray, previous_wh: np.ndarray, k: float) -> np.ndarray:
+    """SiamRPN's scale and aspect-change penalty over the cells of a size map: exp(-(r * s - 1) * k), with s the
+    change of the padded size sqrt((w + p)(h + p)), p = (w + h) / 2, and r the change of aspect ratio, each as
+    max(x, 1 / x), from ``previous_wh`` (the last box, in the size map's units) to each cell's predicted (w, h).
+    1 where the size stays, smaller the more it would jump: a distractor of another size must score higher."""
+    def padded(w, h):
+        pad = (w + h) * 0.5
+        return np.sqrt((w + pad) * (h + pad))
+
+    w, h = np.maximum(size[0], 1e-6), np.maximum(size[1], 1e-6)
+    pw, ph = max(float(previous_wh[0]), 1e-6), max(float(previous_wh[1]), 1e-6)
+    s = padded(w, h) / padded(pw, ph)
+    r = (pw / ph) / (w / h)
+    return np.exp(-(np.maximum(r, 1 / r) * np.maximum(s, 1 / s) - 1) * k).astype(np.float32)
+
+
 def decode_peak(score: np.ndarray, size: np.ndarray, offset: np.ndarray,
-                window: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+                window: np.ndarray | None = None, rank_weight: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
     """Box at the peak of the (windowed) score map, in crop-normalized units [0, 1].
 
     Args:
         score: (F, F) score map in [0, 1]; size: (2, F, F) w, h; offset: (2, F, F) sub-cell x, y.
         window: optional (F, F) multiplier applied before the peak is taken.
+        rank_weight: optional (F, F) multiplier that only ranks the cells (a size-change penalty): the
+            returned value stays the windowed score at the chosen cell, so a lost threshold reads the same.
     Returns: ``(cx, cy, w, h)``, the windowed peak value, and the raw score at the peak.
     """
     f = score.shape[-1]
     windowed = score * window if window is not None else score
-    idx = int(np.argmax(windowed))
+    idx = int(np.argmax(windowed * rank_weight if rank_weight is not None else windowed))
     iy, ix = divmod(idx, f)
     cx = (ix + float(offset[0, iy, ix])) / f
     cy = (iy + float(offset[1, iy, ix])) / f

@@ -120,8 +120,8 @@ def shared_default_model():
     """``load_model()`` once per process: what ``Tracker()`` with no arguments runs on.
 
     Every ``Tracker()`` in a process then shares one pair of onnxruntime sessions (thread-safe, read-only) instead
-    of each loading its own, whose spinning thread pools would contend for the same cores: eight ``Tracker()``
-    tracked at a seventh of the rate of eight trackers sharing one model. Engines whose backends are not
+    of each loading its own, whose spinning thread pools would contend for the same cores (eight ``Tracker()`` that
+    each loaded the model tracked at about a seventh of the rate of eight sharing one). Engines whose backends are not
     thread-safe (OpenVINO's infer requests, OpenCV DNN) get a fresh backend per tracker, as before. A new
     calibration of the default model (its file changed) is picked up by the next call."""
     path = default_model_path()

@@ -27,6 +27,8 @@ from .graph_io import (
 RUNTIME_SETTINGS = {
     "window_power": (math.inf, "the Hanning window's power; 1: OSTrack's window, 0: none"),
     "motion_lead": (2.0, "frames of velocity the search region leads a tracked box by; 0: none"),
+    "scale_penalty": (1.0, "SiamRPN's size-change penalty k ranking the peak; 0: none"),
+    "size_lr": (1.0, "SiamRPN's size smoothing rate (times the penalty and score at the peak); 0: none, the peak's size"),
 }
 
 
@@ -162,6 +164,8 @@ class ModelMetadata:
     lost_search: LostSearch | None = None  # optional: how a lost target is searched for
     window_power: float = 1.0  # optional key: the Hanning window's power (files exported before it: OSTrack's, 1)
     motion_lead: float = 0.0  # optional key: how far the search region leads the box along its velocity (0: none)
+    scale_penalty: float = 0.0  # optional key: SiamRPN's size-change penalty (0: none)
+    size_lr: float = 0.0  # optional key: SiamRPN's size smoothing rate (0: none)
     batch: str = "1"  # optional key: "dynamic" when every input and output has a symbolic batch axis (MultiTracker)
 
     @classmethod
@@ -195,6 +199,8 @@ class ModelMetadata:
                 lost_search=LostSearch.from_props(props),
                 window_power=float(props.get("matrack_rt.window_power", "1.0")),
                 motion_lead=float(props.get("matrack_rt.motion_lead", "0.0")),
+                scale_penalty=float(props.get("matrack_rt.scale_penalty", "0.0")),
+                size_lr=float(props.get("matrack_rt.size_lr", "0.0")),
                 batch=props.get("matrack_rt.batch", "1"),
             )
         except ValueError as exc:

@@ -26,7 +26,7 @@ from .errors import (
 )
 from .geometry import (
     CropInfo, clip_box, coasted_box, crop, crop_info, cxcywh_to_xywh, decode_peak, hanning_window, led_box,
-    lost_search_scale, rect_from_box, scan_centres, update_velocity,
+    lost_search_scale, rect_from_box, scan_centres, size_change_penalty, update_velocity,
 )
 from .loader import default_model_path, onnx_model, shared_default_model
 from .session import LostSearch, ModelMetadata, check_runtime_setting, encode_templates
@@ -182,6 +182,13 @@ class Tracker:
             this many frames of the centre's velocity (an exponential average of its steps, at most one
             side per frame); 0: on the last box (OSTrack). In [0, 2]. Default: the model's metadata
             (``matrack_rt.motion_lead``), else 0.
+        scale_penalty: SiamRPN's size-change penalty k (ours for this tracker): the peak is taken on the windowed
+            score times exp(-(r * s - 1) * k), r and s the aspect and size change from the last box, so a candidate
+            of another size must score higher to win; the score ``ok`` reads is the windowed one. In [0, 1];
+            default: the metadata (``matrack_rt.scale_penalty``), else 0 (none, OSTrack).
+        size_lr: SiamRPN's size smoothing: the new box's size is the last one's moved towards the peak's by
+            ``size_lr`` times the penalty and the score there (the centre is the peak's). In [0, 1]; default: the
+            metadata (``matrack_rt.size_lr``), else 0 (none: the peak's own size, OSTrack).
         update_band: NTC band ``(low, high)``; the dynamic template is replaced when
             low <= s_c <= high. Default: the model's metadata (the shipped model: the paper's
             (0.3, 0.8); the configuration default is (0.5, 1.0)).
@@ -207,7 +214,8 @@ class Tracker:
                  update_band: tuple[float, float] | None = None, min_update_interval: int = 10,
                  lost_threshold: float | None = None, clip_margin: float = 2.0,
                  template_updates: bool = True, lost_search: LostSearch | None = None,
-                 window_power: float | None = None, motion_lead: float | None = None) -> None:
+                 window_power: float | None = None, motion_lead: float | None = None,
+                 scale_penalty: float | None = None, size_lr: float | None = None) -> None:
         if model is None and ntc_model is None and providers is None and intra_op_threads is None:
             model = shared_default_model()  # the shipped model, one per process; the engine calibrated here
         elif model is None:
@@ -247,6 +255,9 @@ class Tracker:
         power = check_runtime_setting("window_power", meta.window_power if window_power is None else window_power)
         self.window = hanning_window(meta.feat_size, power) if hanning else None
         self.motion_lead = check_runtime_setting("motion_lead", meta.motion_lead if motion_lead is None else motion_lead)
+        self.scale_penalty = check_runtime_setting("scale_penalty",
+                                                   meta.scale_penalty if scale_penalty is None else scale_penalty)
+        self.size_lr = check_runtime_setting("size_lr", meta.size_lr if size_lr is None else size_lr)
         self._meta = meta
         self._state: _State | None = None
         self._last: TrackResult | None = None
@@ -311,10 +322,23 @@ class Tracker:
         """Graph 1's answer for one target (``out``: its outputs without the batch axis) decoded; the NTC's
         inputs when an update check is due."""
         st, ls = self._state, self.lost_search
-        box_n, score, _ = decode_peak(out["score_map"][0], out["size_map"], out["offset_map"], look.window)
+        size = out["size_map"]
+        penalty = None
+        if self.scale_penalty or self.size_lr:  # SiamRPN's post-processing, against the last box in crop units
+            last_wh = st.box[2:] * look.info.scale / self._meta.search_size
+            penalty = size_change_penalty(size, last_wh, self.scale_penalty)
+        box_n, score, raw = decode_peak(out["score_map"][0], size, out["offset_map"], look.window,
+                                        penalty if self.scale_penalty else None)
         index = st.frame_index + 1
         ok = score > self.lost_threshold and (not look.beyond_last_region or score > ls.reacquire)
-        new_box = self._frame_box(box_n, look.info) if ok else st.box
+        new_box = st.box
+        if ok:
+            lr = 1.0
+            if self.size_lr:
+                ix = min(int(box_n[0] * self._meta.feat_size), self._meta.feat_size - 1)
+                iy = min(int(box_n[1] * self._meta.feat_size), self._meta.feat_size - 1)
+                lr = self.size_lr * float(penalty[iy, ix]) * raw
+            new_box = self._frame_box(box_n, look.info, st.box[2:], lr)
         ntc_inputs = None
         if ok and self.template_updates and index - st.last_check >= self.min_update_interval:
             # graph 2 scores the current dynamic template and encodes the candidate in one run
@@ -369,10 +393,17 @@ class Tracker:
         return self._last
 
     # --- internals -------------------------------------------------------------------------------
-    def _frame_box(self, box_n: np.ndarray, info: CropInfo) -> np.ndarray:
-        """A crop-normalized peak box as an (x, y, w, h) frame box, clipped to the frame."""
+    def _frame_box(self, box_n: np.ndarray, info: CropInfo, last_wh: np.ndarray | None = None,
+                   lr: float = 1.0) -> np.ndarray:
+        """A crop-normalized peak box as an (x, y, w, h) frame box, clipped to the frame; with ``lr`` < 1 its size is
+        ``last_wh`` moved towards the peak's by ``lr`` (SiamRPN's smoothing), about the peak's centre."""
         h, w = self._state.frame_shape
-        return clip_box(info.to_frame(cxcywh_to_xywh(box_n * self._meta.search_size)), w, h, self.clip_margin)
+        box = info.to_frame(cxcywh_to_xywh(box_n * self._meta.search_size))
+        if lr < 1.0:
+            centre = box[:2] + box[2:] / 2
+            size = np.asarray(last_wh, np.float64) * (1 - lr) + box[2:] * lr
+            box = np.concatenate([centre - size / 2, size])
+        return clip_box(box, w, h, self.clip_margin)
 
     def _template(self, img: np.ndarray, box: np.ndarray) -> np.ndarray:
         return crop(img, template_region(box, self._meta))[None]
