@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Accuracy of the shipped model against NanoTrack v2, every tracker on the same frames: the figures of the
 # README's "Shipped model" table. From the repository root, with the README set-up done:
-#   bash benchmarks/accuracy.sh [DEV_ROOT] [PEER_FOLDER]      (about 15 minutes on 2 cores)
+#   bash benchmarks/accuracy.sh [DEV_ROOT] [PEER_FOLDER]      (about 6 minutes on 2 cores)
 # DEV_ROOT: an OTB-layout folder (default ../shared/data/real/dev); PEER_FOLDER: NanoTrack v2's two ONNX
 # files (default ../shared/peers/nanotrack_v2). Writes the night sets under data/, result files under
 # results/accuracy/ and one JSON per set to benchmarks/results/eval_<set>.json.
