@@ -50,14 +50,21 @@ def default_model_path(batched: bool = False) -> Path:
     )
 
 
+def _model_id_if_calibrated(path) -> str | None:
+    """The model id of ``path`` when a calibration file lies beside it (reading the id builds a session, so a
+    model without one is not opened twice just to find that out), else None."""
+    if not isinstance(path, (str, os.PathLike)) or not Path(path).is_file() or not calibration_path(path).is_file():
+        return None
+    return read_metadata(path).get("matrack_rt.model_id", "")
+
+
 def onnx_model(path, ntc_path=None, *, providers: list[str] | None = None, intra_op_threads: int | None = None,
                spin: bool | None = None) -> OnnxModel:
     """Both graphs in onnxruntime. ``intra_op_threads=None``: this machine's calibration of ``path`` (for its
     model id and core count) when there is one, else the model's recommendation (``OnnxModel``'s default);
     ``spin=None``: the calibration's choice, else spin. ``model.calibrated`` says whether the calibration decided."""
-    calib = None
-    if intra_op_threads is None and isinstance(path, (str, os.PathLike)) and Path(path).is_file():
-        calib = read_calibration(path, read_metadata(path).get("matrack_rt.model_id", ""))
+    model_id = _model_id_if_calibrated(path) if intra_op_threads is None else None
+    calib = read_calibration(path, model_id) if model_id is not None else None
     if calib is None:
         return OnnxModel(path, ntc_path, providers=providers, intra_op_threads=intra_op_threads, spin=spin)
     model = OnnxModel(path, ntc_path, providers=providers, intra_op_threads=calib["intra_op_threads"],
@@ -93,9 +100,8 @@ def load_model(engine: str | None = None, model=None, threads: int | None = None
         default = default_model_path()
         model = default if engine in (None, "onnxruntime") else fp32_graph_of(default)
     if engine is None:
-        choice = None
-        if isinstance(model, (str, os.PathLike)) and Path(model).is_file():
-            choice = calibrated_engine(model, read_metadata(model).get("matrack_rt.model_id", ""), ENGINES)
+        model_id = _model_id_if_calibrated(model)
+        choice = calibrated_engine(model, model_id, ENGINES) if model_id is not None else None
         if choice is None:
             return onnx_model(model, intra_op_threads=threads)
         name, calibrated_threads, graph = choice

@@ -323,22 +323,19 @@ class Tracker:
         inputs when an update check is due."""
         st, ls = self._state, self.lost_search
         size = out["size_map"]
-        penalty = None
+        last_wh = None
         if self.scale_penalty or self.size_lr:  # SiamRPN's post-processing, against the last box in crop units
             last_wh = st.box[2:] * look.info.scale / self._meta.search_size
-            penalty = size_change_penalty(size, last_wh, self.scale_penalty)
-        box_n, score, raw = decode_peak(out["score_map"][0], size, out["offset_map"], look.window,
-                                        penalty if self.scale_penalty else None)
+        penalty = size_change_penalty(size, last_wh, self.scale_penalty) if self.scale_penalty else None
+        box_n, score, raw = decode_peak(out["score_map"][0], size, out["offset_map"], look.window, penalty)
         index = st.frame_index + 1
         ok = score > self.lost_threshold and (not look.beyond_last_region or score > ls.reacquire)
         new_box = st.box
-        if ok:
-            lr = 1.0
-            if self.size_lr:
-                ix = min(int(box_n[0] * self._meta.feat_size), self._meta.feat_size - 1)
-                iy = min(int(box_n[1] * self._meta.feat_size), self._meta.feat_size - 1)
-                lr = self.size_lr * float(penalty[iy, ix]) * raw
-            new_box = self._frame_box(box_n, look.info, st.box[2:], lr)
+        if ok and self.size_lr:  # the penalty of the peak's own size, times its score (SiamRPN's rate)
+            peak_penalty = size_change_penalty(box_n[2:].reshape(2, 1, 1), last_wh, self.scale_penalty)[0, 0]
+            new_box = self._frame_box(box_n, look.info, st.box[2:], self.size_lr * float(peak_penalty) * raw)
+        elif ok:
+            new_box = self._frame_box(box_n, look.info)
         ntc_inputs = None
         if ok and self.template_updates and index - st.last_check >= self.min_update_interval:
             # graph 2 scores the current dynamic template and encodes the candidate in one run
